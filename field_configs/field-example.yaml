@@ -1,0 +1,40 @@
+# A real quadcopter: a PX4 multicopter with a single 3-axis gimbal camera, telemetry over
+# a serial radio, Zenoh over the video/data link to the companion computer's router.
+# Copy this file, then fill in YOUR camera's calibration and YOUR airframe's figures.
+name: field-example
+camera:                 # from a calibration (OpenCV model), not from the datasheet
+  width: 1280
+  height: 960
+  fx: 914.0
+  fy: 914.0
+  cx: 639.5
+  cy: 479.5
+  k1: -0.012
+  k2: 0.004
+rig:
+  kind: gimbal          # one camera: each orientation is its own stop (gimbal pitch + yaw)
+  tilt_deg: 30.0
+planning:
+  safe_height_m: 120.0  # check local regulation (EU open category: 120 m AGL)
+  sample_spacing_m: 3.0
+vehicle:
+  connection_url: serial:///dev/ttyUSB0:57600
+  cruise_speed_m_s: 8.0
+  climb_speed_m_s: 2.5
+  capture_time_s: 2.0
+  takeoff_altitude_m: 30.0
+  max_altitude_m: 130.0
+  min_clearance_m: 25.0
+  geofence_margin_m: 30.0
+  battery_capacity_wh: 120.0
+  power_w: 420.0
+  battery_reserve_pct: 30.0
+bus:
+  mode: client
+  connect: ["tcp/192.168.144.10:7447"]   # the companion computer's zenoh router
+  multicast_scouting: false
+  capture_timeout_s: 8.0
+  capture_retries: 2
+console:
+  host: 127.0.0.1
+  port: 8765

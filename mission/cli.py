@@ -1,0 +1,165 @@
+"""The ``revisit`` command line. Each command is a thin wrapper over one module's
+entry point; errors a user can fix (a bad scene, a bad config) print one clear message
+and exit with status 2 instead of a traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Revisit: fly a drone only where the city has changed.")
+scene_app = typer.Typer(no_args_is_help=True, help="Make scene bundles (rehearsal worlds).")
+app.add_typer(scene_app, name="scene")
+err = Console(stderr=True)
+
+DEFAULT_CFG = Path("field_configs/rehearsal.yaml")
+
+
+def _fail(exc: Exception) -> None:
+    err.print(f"[bold red]error:[/] {exc}")
+    raise typer.Exit(2)
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    from mission.config import ConfigError
+    from planning.scene import SceneError
+
+    extra: list[type[Exception]] = []
+    try:
+        from mission.errors import RevisitError
+
+        extra.append(RevisitError)
+    except ImportError:
+        pass
+    return (ConfigError, SceneError, *extra)
+
+
+def _run(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except _user_errors() as exc:
+        _fail(exc)
+
+
+@app.command()
+def plan(
+    scene_dir: Path = typer.Argument(..., help="scene bundle folder (scene.yaml, t1.glb)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML (default: the embedded rehearsal.yaml)"),
+    out: Path = typer.Option(Path("out/plan"), "--out", "-o", help="output folder"),
+) -> None:
+    """Plan the prior path of a T1 scene and export it (JSON, .plan, .waypoints, GeoJSON, PNG)."""
+    from mission.plan_cmd import run_plan
+
+    _run(run_plan, scene_dir, config, out)
+
+
+@scene_app.command("synth")
+def scene_synth(
+    out: Path = typer.Option(..., "--out", "-o", help="bundle folder to write"),
+    size: float = typer.Option(600.0, "--size", help="side of the square site in metres"),
+    changes: int = typer.Option(6, "--changes", help="number of ground-truth changes"),
+    seed: int = typer.Option(0, "--seed", help="random seed"),
+) -> None:
+    """Generate a synthetic textured, labelled city (T1, T2, ground-truth hulls)."""
+    from mission.world.synth import synth_bundle
+
+    _run(synth_bundle, out, size=size, n_changes=changes, seed=seed)
+
+
+@scene_app.command("from-footprints")
+def scene_from_footprints(
+    footprints: Path = typer.Argument(..., help="building footprints (.geojson or .gpkg) with optional height"),
+    out: Path = typer.Option(..., "--out", "-o", help="bundle folder to write"),
+    changes: int = typer.Option(6, "--changes", help="number of ground-truth changes"),
+    seed: int = typer.Option(0, "--seed", help="random seed"),
+) -> None:
+    """Build a scene bundle from real building footprints."""
+    from mission.world.synth import footprints_bundle
+
+    _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed)
+
+
+@app.command()
+def rehearse(
+    scene_dir: Optional[Path] = typer.Argument(None, help="scene bundle with t2 (default: the bundled demo scene)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML"),
+    out: Path = typer.Option(Path("out/rehearsal"), "--out", "-o", help="result folder"),
+    method: str = typer.Option("revisit", "--method", help="revisit | rd2 | rd3 | full (baselines)"),
+) -> None:
+    """Fly the closed loop in the rehearsal world and write the result folder."""
+    from mission.rehearsal import run_rehearsal
+
+    _run(run_rehearsal, scene_dir, config, out, method=method)
+
+
+@app.command()
+def evaluate(
+    out_dir: Path = typer.Argument(..., help="result folder of a rehearsal or a flight"),
+    scene: Path = typer.Option(..., "--scene", help="scene bundle with ground-truth changes"),
+) -> None:
+    """Score a result folder against ground truth (volume IoU, detected/missed/false)."""
+    from mission.evaluate import run_evaluate
+
+    _run(run_evaluate, out_dir, scene)
+
+
+@app.command()
+def fly(
+    scene_dir: Optional[Path] = typer.Argument(None, help="scene bundle (T1)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="vehicle field config YAML"),
+    out: Path = typer.Option(Path("out/flight"), "--out", "-o", help="result folder"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="resume the flight journalled in this result folder"),
+    yes: bool = typer.Option(False, "--yes", help="confirm take-off without asking (rehearsal, tests)"),
+) -> None:
+    """Fly a real (or SITL) vehicle through MAVSDK; frames arrive over Zenoh."""
+    from mission.controller import run_fly
+
+    _run(run_fly, scene_dir, config, out, resume=resume, yes=yes)
+
+
+@app.command()
+def camera(
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML"),
+    backend: str = typer.Option("sim", "--backend", help="sim | opencv | replay"),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="scene bundle with t2 (sim back end)"),
+    source: Optional[str] = typer.Option(None, "--source", help="device / stream URL (opencv) or folder (replay)"),
+) -> None:
+    """The drone-side camera node: answers capture requests over Zenoh."""
+    from mission.camera_node import run_camera
+
+    _run(run_camera, config, backend=backend, scene=scene, source=source)
+
+
+@app.command("sitl-lite")
+def sitl_lite(
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML"),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="scene bundle (home position)"),
+    port: int = typer.Option(14540, "--port", help="UDP port the ground station listens on"),
+    speedup: float = typer.Option(1.0, "--speedup", help="simulated-time speed-up"),
+) -> None:
+    """A MAVLink autopilot emulator for tests and rehearsal (not a flight controller)."""
+    from mission.sitl.emulator import run_sitl_lite
+
+    _run(run_sitl_lite, config, scene=scene, port=port, speedup=speedup)
+
+
+@app.command()
+def console(
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML"),
+    result: Optional[Path] = typer.Option(None, "--result", help="open a finished result folder"),
+) -> None:
+    """The ground-station operator console (web page on 127.0.0.1 by default)."""
+    from mission.console.server import run_console
+
+    _run(run_console, config, result=result)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""Revisit configuration: one YAML file in ``field_configs/`` -> typed, validated models.
+
+``load_config(path)`` fails with ``ConfigError`` whose message names the file, the bad
+key (dotted path) and what is expected. The resolved configuration is saved next to
+every run's output (``config.resolved.yaml``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, ValidationError
+
+from planning.config import CameraConfig, PlanningConfig, RigConfig, StrictModel
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "field_configs" / "rehearsal.yaml"
+
+
+class ConfigError(ValueError):
+    """A configuration file that cannot be used; the message says where and why."""
+
+
+class VehicleConfig(StrictModel):
+    """The vehicle and its link: flight envelope, speeds, battery."""
+
+    connection_url: str = Field("udpin://0.0.0.0:14540", description="MAVSDK connection URL (udpin://, udpout://, tcpout://, serial://)")
+    system_id: int = Field(1, ge=1, le=255, description="autopilot MAVLink system id")
+    cruise_speed_m_s: float = Field(10.0, gt=0, le=30, description="horizontal cruise speed")
+    climb_speed_m_s: float = Field(3.0, gt=0, le=10, description="vertical speed")
+    max_accel_m_s2: float = Field(3.0, gt=0, description="kinematic acceleration limit")
+    yaw_rate_deg_s: float = Field(60.0, gt=0, description="yaw-rate limit")
+    capture_time_s: float = Field(1.0, ge=0, description="time spent at a view per capture (settle + shutter)")
+    takeoff_altitude_m: float = Field(20.0, gt=0, description="take-off altitude above home")
+    max_altitude_m: float = Field(150.0, gt=0, description="altitude limit above home (geofence ceiling)")
+    min_clearance_m: float = Field(20.0, ge=0, description="minimum clearance of every waypoint above the T1 mesh")
+    geofence_margin_m: float = Field(40.0, ge=0, description="geofence polygon = scene footprint padded by this")
+    battery_capacity_wh: float = Field(90.0, gt=0, description="usable battery energy")
+    power_w: float = Field(350.0, gt=0, description="mean electrical power in flight")
+    battery_reserve_pct: float = Field(25.0, ge=0, lt=100, description="reserve to keep on landing")
+    home_enu: tuple[float, float, float] | None = Field(None, description="take-off point in scene ENU (default: scene centre, ground)")
+
+
+class BusConfig(StrictModel):
+    """Zenoh session: peer or client mode, explicit endpoints, scouting."""
+
+    mode: Literal["peer", "client"] = Field("peer", description="zenoh mode")
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to, e.g. tcp/127.0.0.1:7447")
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on")
+    multicast_scouting: bool = Field(False, description="zenoh multicast scouting (off on field links and in tests)")
+    prefix: str = Field("revisit", description="key expression prefix: <prefix>/<vehicle>/...")
+    vehicle_name: str = Field("uav1", description="vehicle segment of key expressions")
+    capture_timeout_s: float = Field(5.0, gt=0, description="time to wait for a frame after a capture request")
+    capture_retries: int = Field(2, ge=0, description="capture requests retried before the view is skipped")
+
+
+class SimulationConfig(StrictModel):
+    """The rehearsal world: the simulated camera's realism profile and the pose noise."""
+
+    realism_profile: str = Field("default", description="named realism profile (see mission.world.realism)")
+    gnss_sigma_m: float = Field(1.0, ge=0, description="reported position error (1 sigma, per axis)")
+    attitude_sigma_deg: float = Field(0.5, ge=0, description="reported attitude error (1 sigma)")
+    speedup: float = Field(1.0, gt=0, description="simulated-time speed-up of sitl-lite")
+    seed: int = Field(0, description="seed of the simulated camera and vehicle")
+
+
+class PerceptionConfig(StrictModel):
+    """Change detection and 3D change extraction (paper Sec. 5)."""
+
+    matcher: Literal["sift", "orb", "loftr", "disk_lightglue"] = Field("sift", description="local feature back end")
+    weights_path: str | None = Field(None, description="local weights file for a learned matcher")
+    device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of a learned matcher")
+    recent_views: int = Field(8, ge=2, description="Sec. 5: views used for 3D change extraction")
+    detect_scale: float = Field(0.5, gt=0.05, le=1.0, description="image scale for feature detection")
+    range_threshold_m: float = Field(2.5, gt=0, description="geometric cue: T1 vs T2 range difference threshold")
+    min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
+    cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
+    min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")
+    jpeg_quality: int = Field(90, ge=10, le=100, description="JPEG quality of frames on the bus and on disk")
+
+
+class ConsoleConfig(StrictModel):
+    """Operator console (web page fed by the controller's Zenoh topics)."""
+
+    host: str = Field("127.0.0.1", description="bind address (loopback by default)")
+    port: int = Field(8765, ge=1, le=65535, description="HTTP port")
+    token: str | None = Field(None, description="access token for commands; required when host is not loopback")
+
+
+class RevisitConfig(StrictModel):
+    """A whole Revisit configuration (one file in field_configs/)."""
+
+    name: str = Field("rehearsal", description="name of this configuration")
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    rig: RigConfig = Field(default_factory=RigConfig)
+    planning: PlanningConfig = Field(default_factory=PlanningConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
+    bus: BusConfig = Field(default_factory=BusConfig)
+    simulation: SimulationConfig = Field(default_factory=SimulationConfig)
+    console: ConsoleConfig = Field(default_factory=ConsoleConfig)
+
+
+def _expected(err: dict[str, Any]) -> str:
+    kind = err.get("type", "")
+    ctx = err.get("ctx") or {}
+    if kind == "extra_forbidden":
+        return "no such key (check the spelling; see field_configs/rehearsal.yaml)"
+    if kind == "literal_error":
+        return f"one of {ctx.get('expected')}"
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[kind]
+        bound = next(iter(ctx.values())) if ctx else "?"
+        return f"a number {op} {bound}"
+    return err.get("msg", "a valid value")
+
+
+def format_validation_error(source: str, exc: ValidationError) -> str:
+    lines = [f"{source}: invalid configuration"]
+    for err in exc.errors():
+        key = ".".join(str(p) for p in err.get("loc", ())) or "<top level>"
+        got = err.get("input")
+        got_s = "" if isinstance(got, dict) else f" (got {got!r})"
+        lines.append(f"  {key}: expected {_expected(err)}{got_s}")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None = None) -> RevisitConfig:
+    """Read and validate a YAML configuration; ``None`` loads the embedded rehearsal default."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    if not path.is_file():
+        raise ConfigError(f"{path}: configuration file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    try:
+        return RevisitConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(str(path), exc)) from None
+
+
+def dump_config(config: RevisitConfig, path: Path) -> None:
+    """Save the resolved configuration next to a run's output."""
+    path.write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
