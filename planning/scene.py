@@ -291,6 +291,9 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
             col = np.asarray(geom.vertex_attributes["_color"], dtype=np.float32)
         elif "color" in geom.vertex_attributes:
             col = np.asarray(geom.vertex_attributes["color"], dtype=np.float32)
+        elif "color" in getattr(visual, "vertex_attributes", {}):  # glTF COLOR_0 next to a texture
+            col = np.asarray(visual.vertex_attributes["color"], dtype=np.float32)
+            col = col / 255.0 if np.asarray(visual.vertex_attributes["color"]).dtype == np.uint8 else col
         elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
             col = np.asarray(visual.vertex_colors, dtype=np.float32)
         if col is not None and len(col) == nv:

@@ -1,0 +1,313 @@
+"""The closed-loop rehearsal (``revisit rehearse``): Algorithm 1 end to end in one process.
+
+Plan the prior path on T1 (``planning.prior_path``), then fly a kinematic vehicle
+(``mission.kinematics``: take-off at home, climb to the safe height, fly to each stop,
+capture) with the simulated camera in the T2 world (``mission.world.realism``), run the
+real perception on every frame (``perception.pipeline.ChangePerception``), feed the
+tracker (``perception.track.TargetTracker``) and hand its current target to the online
+planner (``planning.online.OnlinePlanner``, Algorithms 1-2). Baselines (``method`` rd2,
+rd3, full; ``planning.baselines``) fly their fixed plans through the same perception.
+
+Writes the result folder of ``shared/design/scene-bundle.md`` through ``mission.journal``
+(summary.json, changes/*.ply, changes.geojson, path.geojson, frames/, log.jsonl), the
+resolved configuration, the planner state (``planner_state.json``) and ``report.html``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mission.config import RevisitConfig, dump_config, load_config
+from mission.errors import RevisitError
+from mission.kinematics import KinematicVehicle
+
+METHODS = ("revisit", "rd2", "rd3", "full")
+MARKER = "rehearsal.json"
+
+
+@dataclass
+class StopPlan:
+    """A stop the vehicle flies to (adapter over ``PlannedView`` and baseline plans)."""
+
+    index: int
+    position: np.ndarray
+    rotations: np.ndarray
+    mode: str
+    planned: object | None = None
+
+
+def _prepare_out(out: Path) -> None:
+    out = Path(out)
+    if (out / "log.jsonl").exists():
+        if not (out / MARKER).exists():
+            raise RevisitError(f"{out} holds a flight's result folder that is not a rehearsal: pick another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _heading_of(rotation: np.ndarray) -> float:
+    from planning.view import heading_tilt_of
+
+    h, _ = heading_tilt_of(rotation)
+    return float(h[0])
+
+
+class _FallbackCamera:
+    """Simulated camera used only while ``mission.world.realism`` is unavailable: the T2
+    render at the true pose, a reported pose with GNSS / attitude noise, JPEG."""
+
+    def __init__(self, world, camera, lighting: str, sim_cfg) -> None:
+        from perception.render import Renderer
+
+        self.r = Renderer(world, lighting=lighting)
+        self.camera = camera
+        self.rng = np.random.default_rng(sim_cfg.seed)
+        self.sim = sim_cfg
+
+    def capture(self, position, rotation, timestamp=0.0):
+        import cv2
+        from scipy.spatial.transform import Rotation
+
+        rgb = self.r.render(self.camera, position, rotation).rgb
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        dpos = self.rng.normal(0.0, self.sim.gnss_sigma_m, 3)
+        drot = Rotation.from_rotvec(np.radians(self.rng.normal(0.0, self.sim.attitude_sigma_deg, 3))).as_matrix()
+        return {"rgb": rgb, "jpeg": buf.tobytes(), "reported_position": np.asarray(position) + dpos,
+                "reported_rotation": drot @ np.asarray(rotation), "true_position": np.asarray(position),
+                "true_rotation": np.asarray(rotation)}
+
+
+def _camera_for(bundle, cfg: RevisitConfig):
+    try:
+        from mission.world.realism import SimulatedCamera, get_profile
+    except ImportError:
+        return _FallbackCamera(bundle.t2, cfg.camera, bundle.t2_lighting, cfg.simulation)
+    return SimulatedCamera(bundle.t2, cfg.camera, get_profile(cfg.simulation.realism_profile), cfg.simulation)
+
+
+def _cap_field(cap, *names):
+    for n in names:
+        if isinstance(cap, dict) and n in cap:
+            return cap[n]
+        if hasattr(cap, n):
+            return getattr(cap, n)
+    raise RevisitError(f"simulated camera capture has none of {names}")
+
+
+def _target_arrays(t):
+    from planning.online import TargetArrays
+
+    if t is None:
+        return None
+    return TargetArrays(points=t.points, hull_vertices=t.hull_vertices, id=int(t.id), hull_faces=t.hull_faces)
+
+
+def _demo_bundle() -> Path:
+    try:
+        from mission.world.synth import demo_bundle
+    except ImportError:
+        raise RevisitError("no SCENE_DIR given and the bundled demo scene (mission.world.synth) is not available") from None
+    return Path(demo_bundle())
+
+
+def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method: str = "revisit",
+                  *, options=None, max_stops: int | None = None, quiet: bool = False, report: bool = True) -> dict:
+    """Fly the closed loop in the rehearsal world; returns the written ``summary.json``.
+
+    ``method``: revisit (prior path + online planner) | rd2 | rd3 (Region-Division grids)
+    | full (whole-scene coverage flight). ``options``: ``planning.online.OnlineOptions``.
+    ``max_stops`` bounds the flight (tests)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mission.journal import Journal
+    from perception.pipeline import ChangePerception, FrameError, FrameInput
+    from perception.track import TargetTracker
+    from planning.online import OnlinePlanner
+    from planning.prior_path import default_home, plan_prior_path
+    from planning.scene import load_bundle
+
+    if method not in METHODS:
+        raise RevisitError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    console = Console(stderr=True, quiet=quiet)
+    cfg = load_config(config)
+    scene_dir = Path(scene_dir) if scene_dir is not None else _demo_bundle()
+    bundle = load_bundle(scene_dir)
+    if bundle.t2 is None:
+        raise RevisitError(f"{scene_dir}: a rehearsal needs the T2 world (t2 in scene.yaml)")
+    out = Path(out)
+    _prepare_out(out)
+    (out / MARKER).write_text(json.dumps({"scene": str(scene_dir), "method": method}))
+    dump_config(cfg, out / "config.resolved.yaml")
+    journal = Journal(out)
+    journal.record("start", scene=bundle.name, method=method, scene_dir=str(scene_dir))
+    P, cam, rig = cfg.planning, cfg.camera, cfg.rig
+    home = np.asarray(cfg.vehicle.home_enu, dtype=np.float64) if cfg.vehicle.home_enu is not None else default_home(bundle.t1)
+    ground_z = float(np.percentile(bundle.t1.vertices[:, 2], 5))
+
+    # ---------------------------------------------------------------- plan
+    t0 = time.perf_counter()
+    planner = None
+    prior_path = None
+    plan_stops: list[StopPlan] = []
+    with console.status(f"planning ({method}) on {bundle.name} ..."):
+        if method == "revisit":
+            prior_path = plan_prior_path(bundle.t1, P, cam, rig, home=home, pad_limit=cfg.vehicle.geofence_margin_m + 200.0)
+            planner = OnlinePlanner(prior_path, bundle.t1.raycasting_scene(), P, cam, rig, options, start=home)
+            prior_views = int(len(prior_path.views))
+        else:
+            from planning.baselines import coverage_flight, region_division
+
+            bxy = bundle.extent_xy
+            plan = coverage_flight(bxy, cam, rig, P.safe_height_m, ground_z, double_grid=False) if method == "full" \
+                else region_division(bxy, cam, rig, P.safe_height_m, ground_z, int(method[2]))
+            plan_stops = [StopPlan(i, plan.positions[i], plan.rotations[i], method) for i in range(plan.n_stops)]
+            prior_views = plan.n_views
+    prior_time = time.perf_counter() - t0
+    journal.record("plan", method=method, prior_views=prior_views, seconds=round(prior_time, 3),
+                   stops=(int(prior_path.stop_positions.shape[0]) if prior_path is not None else len(plan_stops)))
+    console.print(f"[bold]{method}[/]: {prior_views} planned views, planning {prior_time:.1f} s")
+
+    # ---------------------------------------------------------------- fly
+    perception = ChangePerception(bundle.t1, cam, cfg.perception, t1_lighting=bundle.t1_lighting)
+    tracker = TargetTracker(phi=P.phi)
+    simcam = _camera_for(bundle, cfg)
+    vehicle = KinematicVehicle(cfg.vehicle, home)
+    vehicle.take_off(P.safe_height_m)
+    frame_times: list[float] = []
+    views_flown = 0
+    stops_flown = 0
+    view_id = 0
+    flown_stops: list[dict] = []
+    est_total = (int(prior_path.stop_positions.shape[0]) if prior_path is not None else len(plan_stops)) or 1
+
+    def next_stop(i: int) -> StopPlan | None:
+        if planner is None:
+            return plan_stops[i] if i < len(plan_stops) else None
+        pv = planner.next_view()
+        for ev in planner.pop_events():
+            _target_done(ev)
+        if pv is None:
+            return None
+        return StopPlan(i, pv.position, pv.rotations, pv.mode, pv)
+
+    def _target_done(ev) -> None:
+        journal.record("target_done", target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4),
+                       reason=ev.reason)
+        tracker.finish_current()
+        if planner is not None:
+            planner.set_target(_target_arrays(tracker.current))
+
+    progress = Progress(TextColumn("[bold blue]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stops"),
+                        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, transient=False)
+    with progress:
+        task = progress.add_task(f"{method} flight", total=est_total, info="")
+        i = 0
+        while True:
+            if max_stops is not None and i >= max_stops:
+                journal.record("stop_limit", max_stops=max_stops)
+                break
+            sp = next_stop(i)
+            if sp is None:
+                break
+            rots = np.asarray(sp.rotations).reshape(-1, 3, 3)
+            vehicle.fly_to(sp.position, _heading_of(rots[0]))
+            clusters_all = []
+            for k, rot in enumerate(rots):
+                if k > 0 and rig.kind == "gimbal":
+                    vehicle.turn_to(_heading_of(rot))
+                if k == 0 or rig.kind == "gimbal":
+                    vehicle.capture()
+                cap = simcam.capture(sp.position, rot, vehicle.time_s)
+                rgb = _cap_field(cap, "rgb", "image")
+                jpeg = _cap_field(cap, "jpeg")
+                rpos = np.asarray(_cap_field(cap, "reported_position", "position"), dtype=np.float64)
+                rrot = np.asarray(_cap_field(cap, "reported_rotation", "rotation"), dtype=np.float64)
+                tf = time.perf_counter()
+                try:
+                    res = perception.process(FrameInput(view_id, rgb, rpos, rrot, vehicle.time_s))
+                except FrameError as exc:
+                    journal.record("frame_error", view_id=view_id, error=str(exc))
+                    res = None
+                frame_times.append(time.perf_counter() - tf)
+                meta = {"stop": sp.index, "mode": sp.mode, "reported_position": rpos, "reported_rotation": rrot,
+                        "true_position": sp.position, "true_rotation": rot, "flight_time_s": vehicle.time_s}
+                if res is not None:
+                    meta.update({"refined_position": res.refined_position, "refined_rotation": res.refined_rotation,
+                                 "stats": {k2: v for k2, v in res.stats.items() if isinstance(v, (int, float, str, bool))},
+                                 "timings": res.timings, "clusters": len(res.clusters)})
+                    clusters_all.extend(res.clusters)
+                journal.write_frame(view_id, views_flown, jpeg, meta, None if res is None else res.diff_mask)
+                tracker.update(res.clusters if res is not None else [], sp.position)
+                view_id += 1
+                views_flown += 1
+            stops_flown += 1
+            target = tracker.current
+            rec = {"stop": sp.index, "mode": sp.mode, "position_enu": [round(float(c), 2) for c in sp.position],
+                   "views": int(len(rots)), "clusters": len(clusters_all), "target": None if target is None else int(target.id),
+                   "queue": len(tracker.queue), "flight_time_s": round(vehicle.time_s, 2)}
+            if planner is not None:
+                events = planner.observe(sp.planned, _target_arrays(target))
+                rec["nbv_ms"] = round(planner.step_times[-1] * 1000.0, 2)
+                rec["planned"] = sp.planned.to_record()
+                journal.record("view", **rec)
+                for ev in events:
+                    _target_done(ev)
+            else:
+                journal.record("view", **rec)
+            flown_stops.append(rec)
+            i += 1
+            if i > progress.tasks[0].total:
+                progress.update(task, total=i + 1)
+            progress.update(task, advance=1, info=f"views {views_flown}  targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
+    vehicle.return_home()
+
+    # ---------------------------------------------------------------- results
+    targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    min_vol = cfg.perception.min_change_volume_m3
+    targets = [t for t in targets if t.volume >= min_vol]
+    hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
+    records = journal.write_hulls(hulls, bundle.geo, properties=[{"kind": t.kind, "target_id": int(t.id)} for t in targets])
+    track = vehicle.track_array
+    length = journal.write_path(track[:, 1:], bundle.geo, record=True)
+    nbv = planner.step_times if planner is not None else []
+    summary = {
+        "scene": bundle.name,
+        "method": method,
+        "views_flown": int(views_flown),
+        "stops_flown": int(stops_flown),
+        "path_length_m": round(float(length), 2),
+        "flight_time_s": round(float(vehicle.time_s), 2),
+        "prior_views": int(prior_views),
+        "changes": [r.summary_entry() for r in records],
+        "timing_s": {"prior_planning": round(prior_time, 4),
+                     "nbv_step_mean": round(float(np.mean(nbv)), 5) if nbv else 0.0,
+                     "nbv_step_max": round(float(np.max(nbv)), 5) if nbv else 0.0,
+                     "perception_frame_mean": round(float(np.mean(frame_times)), 4) if frame_times else 0.0},
+        "rig": rig.kind,
+        "home_enu": [round(float(c), 3) for c in home],
+    }
+    if planner is not None:
+        summary["planner"] = {"modes": planner.mode_counts, "explored": [{k: v for k, v in e.items() if k != "hull"} for e in planner.explored],
+                              "prior_seen_fraction": round(planner.prior_seen_fraction, 4),
+                              "prior_path_length_m": round(float(prior_path.length), 2),
+                              "prior_stops": int(prior_path.stop_positions.shape[0])}
+        (out / "planner_state.json").write_text(json.dumps(planner.to_dict()))
+    summary = journal.write_summary(summary)
+    plan_xy = prior_path.stop_positions if prior_path is not None else np.array([s.position for s in plan_stops]).reshape(-1, 3)
+    journal.record("end", views_flown=views_flown, path_length_m=round(float(length), 2))
+    journal.close()
+    if report:
+        from mission.report import write_report
+
+        write_report(out, bundle, summary, plan_positions=plan_xy, home=home, track=track[:, 1:],
+                     stops=flown_stops, hulls=hulls)
+    console.print(f"[green]done[/]: {views_flown} views, {length:.0f} m, {vehicle.time_s:.0f} s flight, "
+                  f"{len(records)} changes -> {out}")
+    return summary

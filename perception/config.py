@@ -1,0 +1,77 @@
+"""Parameters of change detection and 3D change extraction (paper Sec. 5).
+
+``DetectionParams`` is the perception core's own plain dataclass (no I/O, no pydantic);
+``DetectionParams.from_config(mission.config.PerceptionConfig)`` converts the mission's
+configuration section, copying the fields it has and keeping defaults for the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+
+@dataclass
+class DetectionParams:
+    """Every knob of ``perception`` (distances in metres, angles in degrees)."""
+
+    # features (perception.features)
+    matcher: str = "sift"
+    """local feature back end: 'sift' (OpenCV) or a learned one ('loftr', 'disk_lightglue')"""
+    weights_path: str | None = None
+    """local weights file of a learned matcher"""
+    device: str = "cpu"
+    detect_scale: float = 0.5
+    """images are resized by this factor before feature detection"""
+    sift_contrast: float = 0.01
+    """SIFT contrast threshold (low: many keypoints on weak texture)"""
+    max_features: int = 8000
+    ratio: float = 0.8
+    """Lowe ratio test"""
+    # two-view geometry (perception.geometry)
+    min_baseline_m: float = 6.0
+    max_baseline_m: float = 80.0
+    pair_partners: int = 2
+    """earlier frames of the sequence paired with each new frame"""
+    min_inliers: int = 60
+    gnss_sigma_m: float = 1.0
+    """weak prior on camera centres in the scaled point-to-plane alignment"""
+    icp_iterations: int = 25
+    icp_fit_m: float = 1.0
+    icp_min_fit_fraction: float = 0.6
+    """alignment accepted when this fraction of all points lies within icp_fit_m of T1
+    (perception-notes: >= 85 % of unchanged points; changed points are part of 'all')"""
+    range_threshold_m: float = 2.5
+    """ray-range comparison: |range(T1) - range(T2)| above this is a change"""
+    # dense check (perception.geometry.photo_consistency)
+    ncc_window: int = 7
+    ncc_threshold: float = 0.35
+    min_texture: float = 6.0
+    """grey-level std (0-255) below which a window is textureless (no photo-consistency vote)"""
+    # appearance cue (perception.detect)
+    cell_px: int = 32
+    appearance: bool = True
+    """compute the appearance cue (T1 render vs capture); fusion lets it extend, never
+    start, a geometric change region"""
+    # extraction (perception.extract)
+    recent_views: int = 8
+    cluster_eps_m: float = 3.0
+    min_cluster_points: int = 30
+    min_change_volume_m3: float = 150.0
+    merge_distance_m: float = 4.0
+    voxel_m: float = 1.0
+    min_view_support: int = 2
+    """a change voxel must be seen changed in this many views (consistency across views)"""
+
+    @classmethod
+    def from_config(cls, config: Any | None) -> "DetectionParams":
+        """From ``mission.config.PerceptionConfig`` (or any object / mapping with some of
+        these field names); ``None`` gives the defaults."""
+        if config is None:
+            return cls()
+        if isinstance(config, cls):
+            return config
+        data = config if isinstance(config, dict) else (
+            config.model_dump() if hasattr(config, "model_dump") else vars(config))
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})

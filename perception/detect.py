@@ -1,0 +1,118 @@
+"""Image change detection (paper Sec. 5 and Algorithm 1 line 8, ``D_j <- Match(I_j^T1, I_j^T2)``).
+
+Two cues, fused:
+
+- ``appearance_mask``: the paper's I_diff. Local features on the T1 render (at the refined
+  pose) and on the T2 capture, ratio test, then verification by the known geometry: both
+  images are taken from the same pose, so a right match lies within ``tol_px`` of its
+  keypoint. Image cells holding enough T2 keypoints of which almost none found a verified
+  T1 match are candidate change. Cells with few keypoints (uniform roofs, water) abstain,
+  and T1 labels mark water / vehicles / boats / sky as 'don't care'.
+- ``geometry_mask``: from ``perception.geometry.photo_consistency`` votes (dense) and the
+  ray-range classified triangulated points (sparse), cleaned by morphology.
+- ``fuse``: geometry first; appearance only extends a geometric region into its
+  neighbourhood (the notes: appearance alone reaches F1 0.0-0.4 across time, shadows
+  and baked light differ).
+
+All masks are ``(h, w) bool`` at the detection scale unless said otherwise.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from perception.features import Features
+from perception.geometry import DONT_CARE_LABELS
+
+
+def dont_care_mask(label: np.ndarray) -> np.ndarray:
+    """``(h, w) bool``: sky (-1), water, vehicles, boats in the T1 label render."""
+    return (label < 0) | np.isin(label, DONT_CARE_LABELS)
+
+
+def appearance_mask(t2: Features, t1: Features, matches: np.ndarray, shape: tuple[int, int], scale: float,
+                    cell_px: int = 32, tol_px: float = 6.0, min_keypoints: int = 8, max_match_fraction: float = 0.1) -> np.ndarray:
+    """I_diff on a grid of ``cell_px`` (full-resolution pixels) cells, returned at
+    ``shape`` (detection scale). ``matches (M, 2)`` index T2 features, T1 features."""
+    H, W = t2.image_shape
+    ny, nx = int(np.ceil(H / cell_px)), int(np.ceil(W / cell_px))
+    kp = t2.keypoints
+    cell = (np.clip(kp[:, 1] // cell_px, 0, ny - 1) * nx + np.clip(kp[:, 0] // cell_px, 0, nx - 1)).astype(np.int64)
+    total = np.bincount(cell, minlength=nx * ny)
+    ok = np.zeros(len(kp), bool)
+    if len(matches):
+        d = np.linalg.norm(t2.keypoints[matches[:, 0]] - t1.keypoints[matches[:, 1]], axis=1)
+        ok[matches[d < tol_px, 0]] = True
+    good = np.bincount(cell[ok], minlength=nx * ny)
+    changed = (total >= min_keypoints) & (good <= max_match_fraction * total)
+    grid = changed.reshape(ny, nx).astype(np.uint8)
+    big = cv2.resize(grid, (nx * cell_px, ny * cell_px), interpolation=cv2.INTER_NEAREST)[:H, :W]
+    return cv2.resize(big, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+
+
+def splat(uv: np.ndarray, shape: tuple[int, int], radius: int) -> np.ndarray:
+    """``(h, w) bool`` discs of ``radius`` px around pixels ``uv (N, 2)``."""
+    m = np.zeros(shape, np.uint8)
+    if len(uv):
+        u = np.clip(np.round(uv[:, 0]).astype(int), 0, shape[1] - 1)
+        v = np.clip(np.round(uv[:, 1]).astype(int), 0, shape[0] - 1)
+        m[v, u] = 1
+        if radius > 0:
+            m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1)))
+    return m > 0
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Fill regions of ``mask`` enclosed by it (flood fill from the border)."""
+    m = mask.astype(np.uint8)
+    h, w = m.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = m
+    ff = pad.copy()
+    cv2.floodFill(ff, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 1)
+    holes = ff[1:-1, 1:-1] == 0
+    return mask | holes
+
+
+def remove_small(mask: np.ndarray, min_area: int) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+    return keep[lab]
+
+
+def geometry_mask(ncc_votes: list[np.ndarray], shape: tuple[int, int], ncc_threshold: float, dont_care: np.ndarray,
+                  changed_uv: np.ndarray | None = None, unchanged_uv: np.ndarray | None = None,
+                  min_area_px: int = 60) -> tuple[np.ndarray, dict]:
+    """Fused geometric mask from per-partner NCC images (NaN = no vote) and sparse points.
+
+    A pixel is inconsistent with T1 when every partner with a vote disagrees (max NCC
+    below ``ncc_threshold``). Morphology: opening removes speckle, closing and hole
+    filling bridge textureless interiors; components under ``min_area_px`` are dropped.
+    Sparse changed points (``changed_uv``, detection-scale pixels) add small discs."""
+    h, w = shape
+    inconsistent = np.zeros(shape, bool)
+    voted = np.zeros(shape, bool)
+    if ncc_votes:
+        stack = np.stack(ncc_votes)
+        voted = np.isfinite(stack).any(axis=0)
+        best = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
+        inconsistent = voted & (best < ncc_threshold)
+    k3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    m = cv2.morphologyEx(inconsistent.astype(np.uint8), cv2.MORPH_OPEN, k3)
+    if changed_uv is not None and len(changed_uv):
+        m |= splat(changed_uv, shape, max(2, int(round(0.006 * w)))).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (11, 11)))
+    m = fill_holes(m > 0) & ~dont_care
+    m = remove_small(m, min_area_px)
+    return m, {"voted_fraction": float(voted.mean()), "inconsistent_fraction": float(inconsistent.mean())}
+
+
+def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, reach_px: int = 15) -> np.ndarray:
+    """Geometry first: the fused mask is the geometric one plus appearance cells within
+    ``reach_px`` of it (appearance extends, never starts, a change region)."""
+    if not appearance.any() or not geometry.any():
+        return geometry & ~dont_care
+    near = cv2.dilate(geometry.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach_px + 1,) * 2)) > 0
+    return (geometry | (appearance & near)) & ~dont_care

@@ -1,0 +1,122 @@
+"""Local features and matching: the matcher behind both change cues (paper Sec. 5,
+'image feature matching'; the paper used GIM/DKM, Revisit SIFT on the CPU).
+
+``FeatureMatcher`` is the interface: ``detect(rgb) -> Features`` and
+``match(a, b) -> (M, 2)`` index pairs into ``a`` and ``b``. ``SiftMatcher`` detects at a
+reduced scale (``detect_scale``) with a low contrast threshold, matches with FLANN and
+Lowe's ratio test, mutual-nearest filtered. Keypoints are always returned in full-image
+pixel coordinates. A learned matcher (``perception.learned``) implements the same
+interface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Features:
+    """``keypoints (N, 2) float64`` full-resolution pixels (x, y); ``descriptors (N, D)
+    float32``; ``image_shape (H, W)`` of the full image."""
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    image_shape: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(len(self.keypoints))
+
+
+class FeatureMatcher(Protocol):
+    def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features: ...
+
+    def match(self, a: Features, b: Features) -> np.ndarray: ...
+
+
+def to_gray(rgb: np.ndarray, scale: float) -> np.ndarray:
+    """``(H, W, 3) uint8`` -> ``(h, w) uint8`` grey image resized by ``scale``."""
+    gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    if scale != 1.0:
+        gray = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return gray
+
+
+class SiftMatcher:
+    """OpenCV SIFT at ``scale`` + FLANN kd-tree + ratio test + mutual check."""
+
+    def __init__(self, scale: float = 0.5, contrast: float = 0.01, max_features: int = 8000, ratio: float = 0.8):
+        self.scale = float(scale)
+        self.ratio = float(ratio)
+        self.sift = cv2.SIFT_create(nfeatures=int(max_features), contrastThreshold=float(contrast))
+        self.flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
+
+    def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features:
+        gray = to_gray(rgb, self.scale)
+        m = None
+        if mask is not None:
+            m = cv2.resize(mask.astype(np.uint8) * 255, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
+        kps, desc = self.sift.detectAndCompute(gray, m)
+        if desc is None or not kps:
+            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), rgb.shape[:2])
+        pts = np.array([k.pt for k in kps], dtype=np.float64)
+        # centre-of-pixel convention: full = (half + 0.5) / s - 0.5
+        pts = (pts + 0.5) / self.scale - 0.5
+        return Features(pts, desc.astype(np.float32), rgb.shape[:2])
+
+    def detect_scaled(self, rgb_small: np.ndarray, full_shape: tuple[int, int]) -> Features:
+        """Detect on an image already at the detection scale (e.g. a T1 render made at
+        that scale); keypoints are returned in full-resolution pixels of ``full_shape``."""
+        gray = to_gray(rgb_small, 1.0)
+        kps, desc = self.sift.detectAndCompute(gray, None)
+        if desc is None or not kps:
+            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), full_shape)
+        sx = full_shape[1] / gray.shape[1]
+        pts = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) * sx - 0.5
+        return Features(pts, desc.astype(np.float32), full_shape)
+
+    def match(self, a: Features, b: Features) -> np.ndarray:
+        return ratio_match(a.descriptors, b.descriptors, self.ratio, self.flann)
+
+
+def ratio_match(da: np.ndarray, db: np.ndarray, ratio: float, flann=None) -> np.ndarray:
+    """``(M, 2)`` index pairs passing Lowe's ratio test in both directions' nearest
+    neighbour (mutual check)."""
+    if len(da) < 2 or len(db) < 2:
+        return np.zeros((0, 2), np.int64)
+    flann = flann or cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
+    knn = flann.knnMatch(da, db, k=2)
+    ia, ib, d1, d2 = [], [], [], []
+    for m in knn:
+        if len(m) == 2:
+            ia.append(m[0].queryIdx)
+            ib.append(m[0].trainIdx)
+            d1.append(m[0].distance)
+            d2.append(m[1].distance)
+    if not ia:
+        return np.zeros((0, 2), np.int64)
+    ia, ib = np.array(ia), np.array(ib)
+    keep = np.array(d1) < ratio * np.array(d2)
+    ia, ib = ia[keep], ib[keep]
+    # mutual: for every b keep only its best a (smallest distance)
+    dist = np.array(d1)[keep]
+    order = np.lexsort((dist, ib))
+    ib_s = ib[order]
+    first = np.ones(len(ib_s), bool)
+    first[1:] = ib_s[1:] != ib_s[:-1]
+    sel = order[first]
+    return np.stack([ia[sel], ib[sel]], axis=1).astype(np.int64)
+
+
+def make_matcher(params) -> FeatureMatcher:
+    """The matcher named by ``params.matcher`` (``perception.config.DetectionParams``)."""
+    if params.matcher == "sift":
+        return SiftMatcher(params.detect_scale, params.sift_contrast, params.max_features, params.ratio)
+    if params.matcher in ("loftr", "disk_lightglue"):
+        from perception.learned import LearnedMatcher
+
+        return LearnedMatcher(params.weights_path, params.device, params.detect_scale)
+    raise ValueError(f"unknown matcher {params.matcher!r}; expected 'sift', 'loftr' or 'disk_lightglue'")

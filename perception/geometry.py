@@ -1,0 +1,328 @@
+"""The geometric change cue: T2-T2 two-view geometry against the T1 mesh (what the paper
+left unused in Sec. 5: the drone's own pose for every image).
+
+1. ``relative_pose``: essential matrix with MAGSAC (``cv2.USAC_MAGSAC``) between two T2
+   captures of the same flight, ``x2 ~ K (R x1 + t)``, ``|t| = 1``.
+2. ``triangulate``: linear triangulation in the first camera's frame (baseline 1), with
+   reprojection and parallax filters.
+3. ``align_to_mesh``: a robust *scaled* point-to-plane ICP of the triangulated points onto
+   T1, ``p_world = s R p_local + t`` (7 parameters), minimising
+
+       sum_i rho(n_i . (S(p_i) - q_i)) / sigma_p^2  +  sum_k |S(c_k) - g_k|^2 / sigma_g^2
+
+   (``q_i, n_i`` closest T1 point and its normal; ``rho`` Tukey's biweight with an
+   annealed scale; ``c_k`` camera centres, ``g_k`` their GNSS positions, ``sigma_g`` the
+   weak 1 m prior). The result also corrects the reported camera poses.
+4. ``ray_range_compare``: along each viewing ray, range to the T2 point against range to
+   T1: T2 in front of T1 -> added / raised; T1 in front of the T2 point -> removed.
+5. ``photo_consistency``: the dense check where features are sparse: warp one T2 capture
+   into another through the T1 depth (refined poses); where T1's geometry is right the
+   two T2 images agree (same light), where it changed they do not (NCC), textureless
+   windows abstain.
+
+Frames: ENU world; cameras OpenCV with ``rotation`` = cam2world (``planning.view``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from planning.config import LABEL_ID
+
+DONT_CARE_LABELS = (LABEL_ID["water"], LABEL_ID["vehicle"], LABEL_ID["boat"])
+
+
+@dataclass
+class Pose:
+    """``position (3,)`` ENU camera centre, ``rotation (3, 3)`` cam2world."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+
+    def world2cam(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points) - self.position) @ self.rotation
+
+
+@dataclass
+class Similarity:
+    """``p_world = s R p + t``."""
+
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        return self.s * np.asarray(p) @ self.R.T + self.t
+
+
+@dataclass
+class TwoView:
+    """A triangulated T2-T2 pair. ``points (N, 3)`` world (after alignment), ``uv1, uv2 (N, 2)``
+    their pixels in the two captures, ``poses`` the refined poses of both captures,
+    ``aligned`` whether the T1 alignment was accepted, ``stats`` figures."""
+
+    points: np.ndarray
+    uv1: np.ndarray
+    uv2: np.ndarray
+    poses: tuple[Pose, Pose]
+    aligned: bool
+    stats: dict = field(default_factory=dict)
+
+
+def relative_pose(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, threshold_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(R (3, 3), t (3,) unit, inliers (N,) bool)`` with ``x_cam2 = R x_cam1 + t`` from
+    pixel correspondences ``x1, x2 (N, 2)`` (MAGSAC essential matrix + cheirality)."""
+    n = len(x1)
+    if n < 8:
+        raise ValueError(f"relative pose needs >= 8 matches, got {n}")
+    E, mask = cv2.findEssentialMat(x1, x2, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=threshold_px)
+    if E is None or E.shape != (3, 3):
+        raise ValueError("no essential matrix found")
+    inl = mask.ravel().astype(bool)
+    _, R, t, m2 = cv2.recoverPose(E, x1, x2, K, mask=mask.copy())
+    inl &= m2.ravel() > 0
+    return R, t.ravel() / max(np.linalg.norm(t), 1e-12), inl
+
+
+def triangulate(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                max_reproj_px: float = 2.0, min_parallax_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``(N, 3)`` in camera-1 coordinates and a keep mask ``(N,)`` (in front of both
+    cameras, reprojection below ``max_reproj_px``, parallax above ``min_parallax_deg``)."""
+    P1 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = K @ np.hstack([R, t.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, x1.T.astype(np.float64), x2.T.astype(np.float64))
+    X = (X[:3] / X[3]).T
+    X2 = X @ R.T + t
+    ok = (X[:, 2] > 0) & (X2[:, 2] > 0)
+    p1 = X @ K.T
+    p2 = X2 @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e1 = np.linalg.norm(p1[:, :2] / p1[:, 2:3] - x1, axis=1)
+        e2 = np.linalg.norm(p2[:, :2] / p2[:, 2:3] - x2, axis=1)
+        c2 = -R.T @ t
+        a = X / np.linalg.norm(X, axis=1, keepdims=True)
+        b = X - c2
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        par = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1, 1)))
+    ok &= (e1 < max_reproj_px) & (e2 < max_reproj_px) & (par > min_parallax_deg)
+    ok &= np.isfinite(X).all(axis=1)
+    return X, ok
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` cross-product matrices."""
+    z = np.zeros(len(a))
+    return np.stack([np.stack([z, -a[:, 2], a[:, 1]], -1), np.stack([a[:, 2], z, -a[:, 0]], -1),
+                     np.stack([-a[:, 1], a[:, 0], z], -1)], axis=1)
+
+
+def closest_on_mesh(scene, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest T1 points ``(N, 3)``, their face normals ``(N, 3)`` and face ids ``(N,)``."""
+    import open3d as o3d
+
+    res = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)))
+    return (res["points"].numpy().astype(np.float64), res["primitive_normals"].numpy().astype(np.float64),
+            res["primitive_ids"].numpy().astype(np.int64))
+
+
+def ray_correspondences(scene, centre: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point, the first T1 surface point on the ray from ``centre`` through it:
+    ``(q (N, 3), normal (N, 3), hit (N,) bool)``. Along-ray correspondences stay right
+    under large depth errors (a closest point may lie on a back face or a far wall)."""
+    import open3d as o3d
+
+    d = points - centre
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    rays = np.concatenate([np.broadcast_to(centre, d.shape), d], axis=1).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t = ans["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t)
+    q = centre + d * np.where(hit, t, 0.0)[:, None]
+    n = ans["primitive_normals"].numpy().astype(np.float64)
+    return q, n, hit
+
+
+def align_to_mesh(scene, local_points: np.ndarray, local_centres: np.ndarray, gnss: np.ndarray,
+                  init: Similarity, gnss_sigma_m: float = 1.0, point_sigma_m: float = 0.3,
+                  iterations: int = 25, fit_m: float = 1.0, weights_gnss: np.ndarray | None = None,
+                  local_rotations: np.ndarray | None = None, reported_rotations: np.ndarray | None = None,
+                  attitude_sigma_deg: float = 0.5, effective_points: int = 300) -> tuple[Similarity, dict]:
+    """Robust scaled point-to-plane ICP (module docstring, step 3).
+
+    ``local_points (N, 3)``, ``local_centres (K, 3)`` in the reconstruction frame,
+    ``gnss (K, 3)`` reported centres, ``init`` the starting similarity; optional
+    ``local_rotations (K, 3, 3)`` cam2local and ``reported_rotations (K, 3, 3)`` cam2world
+    add a weak attitude prior (``attitude_sigma_deg``): over flat ground the points leave
+    yaw free and two centres a few metres apart fix it only to degrees. Returns the refined
+    similarity and stats: ``fitness`` (fraction of all points within ``fit_m`` of T1),
+    ``rmse`` (of those), ``iterations``.
+    """
+    S = Similarity(float(init.s), np.array(init.R, float), np.array(init.t, float))
+    wg = np.ones(len(gnss)) if weights_gnss is None else np.asarray(weights_gnss, float)
+    n = len(local_points)
+    c_scale = 12.0
+    for it in range(iterations):
+        p = S.apply(local_points)
+        cams = S.apply(local_centres)
+        q, nrm, hit = ray_correspondences(scene, cams[0], p)
+        r = np.einsum("ij,ij->i", nrm, p - q)
+        # Tukey biweight with an annealed scale
+        u = r / c_scale
+        # point residuals are correlated (T1 is a jittered, simplified surface): count them
+        # as at most ``effective_points`` independent observations so the priors keep a say
+        w = np.where(hit & (np.abs(u) < 1), (1 - u ** 2) ** 2, 0.0) / point_sigma_m ** 2 * min(1.0, effective_points / max(n, 1))
+        c = p[w > 0].mean(axis=0) if np.any(w > 0) else p.mean(axis=0)
+        a = p - c
+        J = np.concatenate([np.einsum("ij,ij->i", nrm, a)[:, None], np.cross(a, nrm), nrm], axis=1)  # (N, 7)
+        H = (J * w[:, None]).T @ J
+        g = (J * w[:, None]).T @ r
+        ac = cams - c
+        Jc = np.concatenate([ac[:, :, None], -_skew(ac), np.broadcast_to(np.eye(3), (len(ac), 3, 3))], axis=2)  # (K,3,7)
+        rc = cams - gnss
+        wc = wg / gnss_sigma_m ** 2
+        H += np.einsum("k,kij,kil->jl", wc, Jc, Jc)
+        g += np.einsum("k,kij,ki->j", wc, Jc, rc)
+        if local_rotations is not None:
+            wa = 1.0 / np.radians(attitude_sigma_deg) ** 2
+            for Rl, Rr in zip(local_rotations, reported_rotations):
+                # r = log(Rr^T R_S Rl) in the reported camera frame; d r / d omega = Rr^T
+                ra = cv2.Rodrigues(Rr.T @ S.R @ Rl)[0].ravel()
+                Ja = np.zeros((3, 7))
+                Ja[:, 1:4] = Rr.T
+                H += wa * Ja.T @ Ja
+                g += wa * Ja.T @ ra
+        H += np.eye(7) * 1e-6
+        d = -np.linalg.solve(H, g)
+        ds, om, dt = d[0], d[1:4], d[4:7]
+        Rw = cv2.Rodrigues(om.reshape(3, 1))[0]
+        S = Similarity(S.s * (1 + ds), Rw @ S.R, (1 + ds) * Rw @ (S.t - c) + c + dt)
+        c_scale = max(2.0 * fit_m, c_scale * 0.7)
+        if np.abs(d).max() < 1e-6 and c_scale <= 2.0 * fit_m:
+            break
+    p = S.apply(local_points)
+    q, nrm, hit = ray_correspondences(scene, S.apply(local_centres[:1])[0], p)
+    dist = np.where(hit, np.abs(np.einsum("ij,ij->i", nrm, p - q)), np.inf)
+    fit = dist < fit_m
+    stats = {"fitness": float(fit.mean()) if n else 0.0, "rmse": float(np.sqrt(np.mean(dist[fit] ** 2))) if fit.any() else float("nan"),
+             "iterations": it + 1, "scale": S.s, "centre_shift_m": float(np.linalg.norm(S.apply(local_centres) - gnss, axis=1).mean())}
+    return S, stats
+
+
+def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: Pose, scene,
+             gnss_sigma_m: float = (1.0, 1.0), icp_iterations: int = 25, fit_m: float = 1.0,
+             min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5) -> TwoView:
+    """Matched pixels ``x1, x2 (N, 2)`` of two captures with reported poses -> triangulated
+    world points aligned to T1 and refined poses (module docstring, steps 1-3).
+    ``gnss_sigma_m`` per capture (a capture already refined gets a tighter prior). Raises
+    ``ValueError`` when the pair gives no usable geometry."""
+    R, t, inl = relative_pose(x1, x2, K)
+    if inl.sum() < min_inliers:
+        raise ValueError(f"only {int(inl.sum())} essential-matrix inliers")
+    X, ok = triangulate(x1[inl], x2[inl], K, R, t)
+    if ok.sum() < min_inliers:
+        raise ValueError(f"only {int(ok.sum())} triangulated points")
+    idx = np.flatnonzero(inl)[ok]
+    X = X[ok]
+    c2_local = -R.T @ t
+    centres_local = np.stack([np.zeros(3), c2_local])
+    gnss = np.stack([pose1.position, pose2.position])
+    # initial similarity: rotation from the reported cam2world of capture 1, scale from GNSS
+    base = np.linalg.norm(gnss[1] - gnss[0])
+    if base < 1e-3:
+        raise ValueError("the two captures are at the same reported position")
+    R0 = pose1.rotation
+    # rotate about capture 1 so the baseline direction matches the reported one (keeps roll)
+    d_loc = R0 @ c2_local
+    d_rep = (gnss[1] - gnss[0]) / base
+    v = np.cross(d_loc, d_rep)
+    ang = np.arctan2(np.linalg.norm(v), float(d_loc @ d_rep))
+    Rb = cv2.Rodrigues((v / max(np.linalg.norm(v), 1e-12) * ang).reshape(3, 1))[0] if ang > 1e-9 else np.eye(3)
+    if ang > np.radians(10):  # GNSS baseline is noisy for short hops; trust it only mildly
+        Rb = np.eye(3)
+    init = Similarity(base, Rb @ R0, gnss[0].astype(float))
+    sig = np.broadcast_to(np.asarray(gnss_sigma_m, float), (2,))
+    S, stats = align_to_mesh(scene, X, centres_local, gnss, init, gnss_sigma_m=1.0, iterations=icp_iterations,
+                             fit_m=fit_m, weights_gnss=1.0 / sig ** 2, local_rotations=np.stack([np.eye(3), R.T]),
+                             reported_rotations=np.stack([pose1.rotation, pose2.rotation]), attitude_sigma_deg=attitude_sigma_deg)
+    aligned = stats["fitness"] >= min_fit
+    if not aligned:
+        S = init
+    P = S.apply(X)
+    p1 = Pose(S.apply(np.zeros((1, 3)))[0], S.R)
+    p2 = Pose(S.apply(c2_local[None])[0], S.R @ R.T)
+    stats.update({"matches": int(len(x1)), "inliers": int(inl.sum()), "points": int(len(X)), "aligned": bool(aligned)})
+    return TwoView(P, x1[idx], x2[idx], (p1, p2), bool(aligned), stats)
+
+
+def ray_hits(scene, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range ``(N,)`` (inf = miss) and face id ``(N,)`` of rays with unit ``directions``."""
+    import open3d as o3d
+
+    rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    return ans["t_hit"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(np.int64)
+
+
+def ray_range_compare(scene, points: np.ndarray, centre: np.ndarray, face_labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed ``range(T1) - range(T2)`` ``(N,)`` along each ray from ``centre (3,)`` through
+    ``points (N, 3)``: positive = T2 point in front of T1 (added / raised), negative = T1 in
+    front of the T2 point (removed). Also a ``dont_care (N,)`` mask (T1 hit on water,
+    vehicles, boats, or no hit)."""
+    d = points - centre
+    r2 = np.linalg.norm(d, axis=1)
+    d = d / np.maximum(r2, 1e-9)[:, None]
+    r1, face = ray_hits(scene, centre, d)
+    miss = ~np.isfinite(r1)
+    lab = np.where(miss, -1, face_labels[np.where(miss, 0, face)])
+    dont = miss | np.isin(lab, DONT_CARE_LABELS)
+    diff = np.where(miss, 0.0, r1 - r2)
+    return diff, dont
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, pose: Pose) -> np.ndarray:
+    """``(H, W, 3)`` world points of a z-depth image (NaN where depth is inf)."""
+    h, w = depth.shape
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    z = np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
+    xc = np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    return xc @ pose.rotation.T.astype(np.float32) + pose.position.astype(np.float32)
+
+
+def _box(img: np.ndarray, k: int) -> np.ndarray:
+    return cv2.boxFilter(img, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
+
+
+def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, depth_i: np.ndarray,
+                      K: np.ndarray, pose_j: Pose, pose_i: Pose, window: int = 7, min_texture: float = 6.0,
+                      visibility_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Dense T1-depth-guided check of capture ``j`` against capture ``i`` (same size grey
+    images, T1 z-depth renders ``depth_j, depth_i`` at the refined poses, intrinsics ``K``
+    of that size). Returns ``ncc (H, W) float32`` (NaN where there is no vote: outside
+    image i, occluded in T1 from i, textureless, sky) and ``valid (H, W) bool``."""
+    X = backproject(depth_j, K, pose_j)
+    h, w = gray_j.shape
+    xc = (X - pose_i.position.astype(np.float32)) @ pose_i.rotation.astype(np.float32)
+    z = xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mx = (K[0, 0] * xc[..., 0] / z + K[0, 2]).astype(np.float32)
+        my = (K[1, 1] * xc[..., 1] / z + K[1, 2]).astype(np.float32)
+    inside = np.isfinite(mx) & np.isfinite(my) & (z > 0) & (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    mx = np.where(inside, mx, -10).astype(np.float32)
+    my = np.where(inside, my, -10).astype(np.float32)
+    zi = cv2.remap(np.where(np.isfinite(depth_i), depth_i, 1e6).astype(np.float32), mx, my, cv2.INTER_NEAREST)
+    visible = inside & (np.abs(zi - z) < visibility_m + 0.01 * np.abs(z))
+    warped = cv2.remap(gray_i.astype(np.float32), mx, my, cv2.INTER_LINEAR)
+    a = gray_j.astype(np.float32)
+    b = warped
+    ma, mb = _box(a, window), _box(b, window)
+    va = _box(a * a, window) - ma * ma
+    vb = _box(b * b, window) - mb * mb
+    cov = _box(a * b, window) - ma * mb
+    sa, sb = np.sqrt(np.maximum(va, 0)), np.sqrt(np.maximum(vb, 0))
+    ncc = np.where(np.minimum(sa, sb) > 1.0, cov / np.maximum(sa * sb, 1e-6), 0.0)
+    vis = cv2.erode(visible.astype(np.uint8), np.ones((window, window), np.uint8)) > 0
+    valid = vis & ((sa > min_texture) | (sb > min_texture))
+    return np.where(valid, ncc, np.nan).astype(np.float32), valid

@@ -1,0 +1,284 @@
+"""Per-frame change perception: Algorithm 1 lines 6-10 (paper Sec. 5) for one T2 capture.
+
+``ChangePerception.process(frame)``:
+
+1. validate the frame (size, finite pose inside the scene, a rotation) -> ``FrameError``;
+2. SIFT at the detection scale on the capture (kept for later pairs);
+3. the geometric cue: pair the capture with up to ``pair_partners`` earlier captures of
+   the sequence that overlap it (``perception.geometry.two_view``: MAGSAC essential
+   matrix, triangulation, scaled point-to-plane alignment onto T1 with a weak GNSS
+   prior; this refines the reported pose), classify the points by ray-range comparison,
+   and check the capture densely against the partners through the T1 depth;
+4. render T1 at the refined pose (cached per view), the appearance cue I_diff (T1 render
+   vs capture), fusion -> ``diff_mask``;
+5. 3D change extraction over the latest ``recent_views`` views -> candidate clusters.
+
+Pure and synchronous; the state is the recent views in memory. A failing frame raises
+``FrameError`` and leaves the state as it was.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from perception.config import DetectionParams
+from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask
+from perception.extract import ChangeCluster, GroundModel, ViewRecord, extract_changes
+from perception.features import Features, make_matcher, to_gray
+from perception.geometry import Pose, photo_consistency, ray_range_compare, two_view
+
+__all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
+
+
+class FrameError(ValueError):
+    """A frame that cannot be used (corrupt image, wrong size, pose outside the scene)."""
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG bytes -> ``(H, W, 3) uint8`` RGB; a corrupt or truncated file is a ``FrameError``."""
+    import io
+
+    from PIL import Image, ImageFile
+
+    ImageFile.LOAD_TRUNCATED_IMAGES = False
+    if not data:
+        raise FrameError("empty image data")
+    try:
+        img = Image.open(io.BytesIO(data))
+        img.load()
+        arr = np.asarray(img.convert("RGB"))
+    except Exception as exc:  # PIL raises OSError / SyntaxError / ValueError on bad data
+        raise FrameError(f"cannot decode the image ({type(exc).__name__}: {exc})") from None
+    if not bytes(data[-2:]) == b"\xff\xd9" and img.format == "JPEG":
+        raise FrameError("truncated JPEG (no end-of-image marker)")
+    return np.ascontiguousarray(arr)
+
+
+@dataclass
+class FrameInput:
+    """One T2 capture: ``rgb (H, W, 3) uint8``, reported ``position (3,)`` ENU and
+    ``rotation (3, 3)`` cam2world, ``timestamp`` seconds."""
+
+    view_id: int
+    rgb: np.ndarray
+    position: np.ndarray
+    rotation: np.ndarray
+    timestamp: float = 0.0
+
+    @classmethod
+    def from_jpeg(cls, view_id: int, jpeg: bytes, position, rotation, timestamp: float = 0.0) -> "FrameInput":
+        return cls(view_id, decode_jpeg(jpeg), np.asarray(position, float), np.asarray(rotation, float), timestamp)
+
+
+@dataclass
+class FrameResult:
+    """Masks ``(H, W) bool`` at full resolution: ``diff_mask`` (fused), ``appearance_mask``,
+    ``geometry_mask``; ``refined_position (3,)``, ``refined_rotation (3, 3)``; candidate
+    ``clusters``; ``stats`` (matches, inliers, icp fitness, ...); ``timings`` seconds
+    (render, matching, geometry, extraction, total)."""
+
+    view_id: int
+    diff_mask: np.ndarray
+    appearance_mask: np.ndarray
+    geometry_mask: np.ndarray
+    refined_position: np.ndarray
+    refined_rotation: np.ndarray
+    clusters: list[ChangeCluster]
+    stats: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Frame:
+    view_id: int
+    features: Features
+    gray: np.ndarray  # detection scale
+    reported: Pose
+    pose: Pose
+    refined: bool
+    record: ViewRecord
+    label: np.ndarray
+
+
+class ChangePerception:
+    """Change detection + 3D change extraction for a sequence of T2 captures."""
+
+    def __init__(self, t1, camera, config=None, t1_lighting: str = "baked", history: int = 16):
+        from perception.render import Renderer, scaled_camera
+        from planning.view import intrinsics_matrix
+
+        self.params = DetectionParams.from_config(config)
+        self.t1 = t1
+        self.camera = camera
+        self.renderer = Renderer(t1, lighting=t1_lighting)
+        self.scene = self.renderer.scene
+        self.ground = GroundModel(t1)
+        self.matcher = make_matcher(self.params)
+        self.scale = float(self.params.detect_scale)
+        self.cam_s = scaled_camera(camera, self.scale)
+        self.K = intrinsics_matrix(camera)
+        self.K_s = intrinsics_matrix(self.cam_s)
+        self.history = int(history)
+        self.frames: list[_Frame] = []
+        b = t1.bounds
+        self._lo, self._hi = b[0], b[1]
+
+    # ------------------------------------------------------------------ validation
+    def _validate(self, f: FrameInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rgb = np.asarray(f.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise FrameError(f"view {f.view_id}: image must be (H, W, 3), got {rgb.shape}")
+        if rgb.shape[:2] != (self.camera.height, self.camera.width):
+            raise FrameError(f"view {f.view_id}: image is {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
+                             f"{self.camera.width}x{self.camera.height}")
+        if rgb.dtype != np.uint8:
+            raise FrameError(f"view {f.view_id}: image must be uint8, got {rgb.dtype}")
+        pos = np.asarray(f.position, float).reshape(-1)
+        rot = np.asarray(f.rotation, float)
+        if pos.shape != (3,) or not np.isfinite(pos).all():
+            raise FrameError(f"view {f.view_id}: position must be 3 finite numbers, got {f.position!r}")
+        if rot.shape != (3, 3) or not np.isfinite(rot).all() or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) \
+                or np.linalg.det(rot) < 0:
+            raise FrameError(f"view {f.view_id}: rotation must be a 3x3 rotation matrix")
+        ext = self._hi - self._lo
+        pad = max(100.0, 0.5 * float(ext[:2].max()))
+        if np.any(pos[:2] < self._lo[:2] - pad) or np.any(pos[:2] > self._hi[:2] + pad) \
+                or pos[2] < self._lo[2] or pos[2] > self._hi[2] + 2000.0:
+            raise FrameError(f"view {f.view_id}: position {np.round(pos, 1).tolist()} is outside the scene "
+                             f"(xy {np.round(self._lo[:2]).tolist()}..{np.round(self._hi[:2]).tolist()})")
+        return rgb, pos, rot
+
+    # ------------------------------------------------------------------ pairing
+    def _footprint(self, pose: Pose) -> np.ndarray:
+        z = pose.rotation[:, 2]
+        g = float(self.ground.height(pose.position[None])[0])
+        t = (pose.position[2] - g) / max(-z[2], 0.2)
+        return pose.position + t * z
+
+    def _partners(self, pose: Pose) -> list[_Frame]:
+        p = self.params
+        fp = self._footprint(pose)
+        width = 2 * np.tan(self.camera.hfov / 2) * max(pose.position[2] - fp[2], 1.0)
+        out = []
+        for fr in reversed(self.frames):
+            base = np.linalg.norm(fr.pose.position - pose.position)
+            if not (p.min_baseline_m <= base <= p.max_baseline_m):
+                continue
+            if np.linalg.norm(self._footprint(fr.pose) - fp) > 0.6 * width:
+                continue
+            if float(fr.pose.rotation[:, 2] @ pose.rotation[:, 2]) < np.cos(np.radians(50)):
+                continue
+            out.append(fr)
+            if len(out) >= p.pair_partners:
+                break
+        return out
+
+    # ------------------------------------------------------------------ main
+    def process(self, frame: FrameInput) -> FrameResult:
+        """One capture -> masks, refined pose, candidate clusters (module docstring)."""
+        t_start = time.perf_counter()
+        rgb, pos, rot = self._validate(frame)
+        p = self.params
+        timings = {"render": 0.0, "matching": 0.0, "geometry": 0.0, "extraction": 0.0}
+        stats: dict = {"partners": 0}
+        t0 = time.perf_counter()
+        feats = self.matcher.detect(rgb)
+        gray = to_gray(rgb, self.scale)
+        timings["matching"] += time.perf_counter() - t0
+        reported = Pose(pos, rot)
+        partners = self._partners(reported)
+        best = None
+        pairs = []
+        for fr in partners:
+            t0 = time.perf_counter()
+            m = self.matcher.match(fr.features, feats)
+            timings["matching"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            try:
+                tv = two_view(fr.features.keypoints[m[:, 0]], feats.keypoints[m[:, 1]], self.K, fr.pose, reported,
+                              self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
+                              icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
+                              min_inliers=p.min_inliers)
+            except ValueError as exc:
+                stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
+                timings["geometry"] += time.perf_counter() - t0
+                continue
+            timings["geometry"] += time.perf_counter() - t0
+            pairs.append((fr, tv))
+            if tv.aligned and (best is None or tv.stats["fitness"] * tv.stats["points"] > best.stats["fitness"] * best.stats["points"]):
+                best = tv
+        refined = best is not None
+        pose = best.poses[1] if refined else reported
+        stats.update({"partners": len(pairs), "aligned": refined})
+        if best is not None:
+            stats.update({k: best.stats[k] for k in ("matches", "inliers", "points", "fitness", "rmse", "scale")})
+        # T1 render at the refined pose (depth, labels; rgb for the appearance cue)
+        t0 = time.perf_counter()
+        want_rgb = bool(p.appearance)
+        r1 = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale, with_rgb=want_rgb)
+        timings["render"] += time.perf_counter() - t0
+        dont = dont_care_mask(r1.label)
+        shape = gray.shape
+        # geometric cue: sparse ray-range points + dense photo-consistency
+        t0 = time.perf_counter()
+        changed_pts, changed_sign, changed_uv = [], [], []
+        votes = []
+        for fr, tv in pairs:
+            if not tv.aligned:
+                continue
+            diff, dc = ray_range_compare(self.scene, tv.points, pose.position, self.t1.face_labels)
+            diff1, dc1 = ray_range_compare(self.scene, tv.points, fr.pose.position, self.t1.face_labels)
+            thr = p.range_threshold_m
+            add = (diff > thr) & (diff1 > thr) & ~dc & ~dc1
+            rem = (diff < -thr) & (diff1 < -thr) & ~dc & ~dc1
+            sel = add | rem
+            changed_pts.append(tv.points[sel])
+            changed_sign.append(np.where(add[sel], 1, -1))
+            changed_uv.append((tv.uv2[sel] + 0.5) * self.scale - 0.5)
+            # the partner's pose relative to this capture as this pair measured it (the
+            # essential matrix is exact to ~0.01 deg; absolute poses are not)
+            A, B = tv.poses
+            Rr = pose.rotation @ B.rotation.T
+            partner = Pose(pose.position + Rr @ (A.position - B.position), Rr @ A.rotation)
+            ncc, _ = photo_consistency(gray, fr.gray, r1.depth, fr.record.depth, self.K_s, pose, partner,
+                                       window=p.ncc_window, min_texture=p.min_texture)
+            votes.append(ncc)
+        cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
+        csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
+        cuv = np.concatenate(changed_uv) if changed_uv else np.zeros((0, 2))
+        gmask, gstats = geometry_mask(votes, shape, p.ncc_threshold, dont, changed_uv=cuv)
+        stats.update(gstats)
+        stats["changed_points"] = int(len(cpts))
+        timings["geometry"] += time.perf_counter() - t0
+        # appearance cue (the paper's I_diff)
+        amask = np.zeros(shape, bool)
+        if want_rgb:
+            t0 = time.perf_counter()
+            f1 = self.matcher.detect_scaled(r1.rgb, (self.camera.height, self.camera.width)) \
+                if hasattr(self.matcher, "detect_scaled") else self.matcher.detect(cv2.resize(r1.rgb, (self.camera.width, self.camera.height)))
+            mm = self.matcher.match(feats, f1)
+            amask = appearance_mask(feats, f1, mm, shape, self.scale, cell_px=p.cell_px) & ~dont
+            timings["matching"] += time.perf_counter() - t0
+        fused = fuse(gmask, amask, dont) if want_rgb else gmask
+        record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign)
+        # 3D change extraction over the recent views (this one included)
+        t0 = time.perf_counter()
+        recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]
+        clusters = extract_changes(recent, self.ground, p)
+        timings["extraction"] += time.perf_counter() - t0
+        # commit the state only now (a failure above leaves it untouched)
+        self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))
+        if len(self.frames) > self.history:
+            self.frames.pop(0)
+        timings["total"] = time.perf_counter() - t_start
+        full = (self.camera.width, self.camera.height)
+
+        def up(m):
+            return cv2.resize(m.astype(np.uint8), full, interpolation=cv2.INTER_NEAREST) > 0
+
+        return FrameResult(frame.view_id, up(fused), up(amask), up(gmask), pose.position.copy(), pose.rotation.copy(),
+                           clusters, stats, timings)

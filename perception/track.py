@@ -1,0 +1,218 @@
+"""Change-area tracking: Algorithm 1, lines 10-16 (paper Sec. 5), plus the queue of
+further change areas ("added to a processing queue and handled sequentially").
+
+How Revisit reads the IoU rule. The paper's text: if IoU(P^t, P^t_j) < phi then
+P^t = P^t u P^t_j, otherwise P^t = P^t_j (Algorithm 1 only writes the union branch).
+Read literally, two disjoint clusters (IoU 0 < phi) would be merged, so a building seen
+on the far side of the block would swell the current target into a hull spanning both.
+Revisit therefore first *associates*, then applies the paper's rule:
+
+- IoU is computed over the convex-hull *volumes* (occupancy of a voxel grid over the two
+  hulls' joint bounding box), not over the point sets: two reconstructions of the same
+  building from different views share almost no points but overlap in volume.
+- A new cluster P_j is associated with the current target when the volumes overlap
+  (IoU > 0) or their point sets come within ``gap_m`` (a partial view of the same
+  building whose hull does not yet reach the old one).
+- Associated and IoU < phi: P^t = P^t u P^t_j (the new view adds an unseen part: grow).
+  Associated and IoU >= phi: P^t = P^t_j (a fresh reconstruction of the same area from
+  the latest, refined views replaces the older one: the paper's text).
+- Not associated: the cluster is a different change area and goes to the queue (merged
+  by the same rule into a queued area it is associated with). Clusters associated with
+  an area already explored (``done``) are ignored so the drone does not return to it.
+- With no current target, the queued or new area nearest the drone becomes current
+  (Algorithm 1 line 10: the nearest change area). ``finish_current`` (the planner found no
+  candidate view left, lines 21-22) pushes T^t to ``done`` and pops the nearest queued.
+
+T^t is the convex hull of P^t (scipy ``ConvexHull``), faces oriented outward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from perception.extract import ChangeCluster
+
+
+@dataclass
+class Target:
+    """A change target T^t: ``points (N, 3)`` P^t, ``hull_vertices (M, 3)``,
+    ``hull_faces (K, 3)`` outward triangles, ``kind``, ``id``, ``volume`` m^3,
+    ``updates`` how many frames changed it."""
+
+    points: np.ndarray
+    hull_vertices: np.ndarray
+    hull_faces: np.ndarray
+    kind: str = "mixed"
+    id: int = 0
+    volume: float = 0.0
+    updates: int = 1
+    history: list[str] = field(default_factory=list)
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.points.mean(axis=0)
+
+
+def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(vertices (M, 3), faces (K, 3) outward, volume)``; degenerate sets give a thin
+    box around their bounds."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    pts = np.asarray(points, float)
+    try:
+        h = ConvexHull(pts)
+    except (QhullError, ValueError):
+        lo, hi = pts.min(0) - 0.25, pts.max(0) + 0.25
+        box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        h = ConvexHull(box)
+        pts = box
+    verts_idx = h.vertices
+    remap = -np.ones(len(pts), np.int64)
+    remap[verts_idx] = np.arange(len(verts_idx))
+    faces = remap[h.simplices]
+    V = pts[verts_idx]
+    # orient outward: normal . (centroid of face - hull centroid) > 0
+    c = V.mean(0)
+    tri = V[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", n, tri.mean(1) - c) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    return V, faces.astype(np.int64), float(h.volume)
+
+
+def _inside(points: np.ndarray, hull_pts: np.ndarray) -> np.ndarray:
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        eq = ConvexHull(hull_pts).equations
+    except (QhullError, ValueError):
+        return np.zeros(len(points), bool)
+    return np.all(points @ eq[:, :3].T + eq[:, 3] <= 1e-9, axis=1)
+
+
+def hull_iou(a: np.ndarray, b: np.ndarray, max_cells: int = 120_000) -> float:
+    """Volume IoU of the convex hulls of point sets ``a (N, 3)`` and ``b (M, 3)``, on a
+    voxel grid of at most ``max_cells`` cells over the joint bounding box."""
+    lo = np.minimum(a.min(0), b.min(0))
+    hi = np.maximum(a.max(0), b.max(0))
+    if np.any(a.max(0) < b.min(0)) or np.any(b.max(0) < a.min(0)):
+        return 0.0
+    ext = np.maximum(hi - lo, 1e-3)
+    step = max((np.prod(ext) / max_cells) ** (1 / 3), 0.05)
+    axes = [np.arange(lo[i] + step / 2, hi[i], step) for i in range(3)]
+    axes = [ax if len(ax) else np.array([lo[i] + ext[i] / 2]) for i, ax in enumerate(axes)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    ia, ib = _inside(g, a), _inside(g, b)
+    union = np.count_nonzero(ia | ib)
+    return float(np.count_nonzero(ia & ib) / union) if union else 0.0
+
+
+def min_gap(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance between two point sets."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(b).query(a, k=1)
+    return float(d.min())
+
+
+def _thin(points: np.ndarray, voxel: float = 0.5, max_points: int = 60_000) -> np.ndarray:
+    key = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    pts = points[np.sort(first)]
+    if len(pts) > max_points:
+        pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+    return pts
+
+
+class TargetTracker:
+    """Algorithm 1 lines 10-16 with a queue (module docstring)."""
+
+    def __init__(self, phi: float = 0.3, gap_m: float = 4.0):
+        if not 0 < phi < 1:
+            raise ValueError(f"phi must be in (0, 1), got {phi}")
+        self.phi = float(phi)
+        self.gap_m = float(gap_m)
+        self._current: Target | None = None
+        self._queue: list[Target] = []
+        self._done: list[Target] = []
+        self._next_id = 1
+        self._last_position = np.zeros(3)
+
+    @property
+    def current(self) -> Target | None:
+        return self._current
+
+    @property
+    def queue(self) -> list[Target]:
+        return list(self._queue)
+
+    @property
+    def done(self) -> list[Target]:
+        return list(self._done)
+
+    def _make(self, points: np.ndarray, kind: str, tid: int | None = None) -> Target:
+        pts = _thin(np.asarray(points, float))
+        V, F, vol = convex_hull(pts)
+        if tid is None:
+            tid, self._next_id = self._next_id, self._next_id + 1
+        return Target(pts, V, F, kind, tid, vol)
+
+    def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
+        iou = hull_iou(t.points, pts)
+        return (iou > 0 or min_gap(pts, t.points) <= self.gap_m), iou
+
+    def _apply_rule(self, t: Target, c: ChangeCluster, iou: float) -> Target:
+        """The paper's rule on an associated pair."""
+        if iou < self.phi:
+            new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id)
+            new.history = t.history + [f"union iou={iou:.2f}"]
+        else:
+            new = self._make(c.points, c.kind, t.id)
+            new.history = t.history + [f"replace iou={iou:.2f}"]
+        new.updates = t.updates + 1
+        return new
+
+    def update(self, clusters: list[ChangeCluster], drone_position: np.ndarray) -> Target | None:
+        """Feed this frame's candidate clusters; returns the current target T^t (or None)."""
+        pos = np.asarray(drone_position, float).reshape(3)
+        self._last_position = pos
+        order = sorted(range(len(clusters)), key=lambda i: float(np.min(np.linalg.norm(clusters[i].points - pos, axis=1))))
+        for i in order:
+            c = clusters[i]
+            if len(c.points) < 4:
+                continue
+            if any(self._associated(d, c.points)[0] for d in self._done):
+                continue
+            if self._current is not None:
+                assoc, iou = self._associated(self._current, c.points)
+                if assoc:
+                    self._current = self._apply_rule(self._current, c, iou)
+                    continue
+            for k, q in enumerate(self._queue):
+                assoc, iou = self._associated(q, c.points)
+                if assoc:
+                    self._queue[k] = self._apply_rule(q, c, iou)
+                    break
+            else:
+                t = self._make(c.points, c.kind)
+                t.history.append("new")
+                self._queue.append(t)
+        if self._current is None:
+            self._pop_nearest()
+        return self._current
+
+    def _pop_nearest(self) -> None:
+        if not self._queue:
+            self._current = None
+            return
+        d = [float(np.min(np.linalg.norm(q.points - self._last_position, axis=1))) for q in self._queue]
+        self._current = self._queue.pop(int(np.argmin(d)))
+
+    def finish_current(self) -> None:
+        """The planner found T^t explored: push it to ``done``, pop the nearest queued area."""
+        if self._current is not None:
+            self._done.append(self._current)
+        self._current = None
+        self._pop_nearest()

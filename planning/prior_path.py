@@ -1,0 +1,295 @@
+"""Prior path planning (paper Sec. 4, supplementary B): greedy redundant-view removal, then a
+TSP tour from and back to the take-off point.
+
+Greedy removal (supplementary B, steps 1-5). All views are unvisited, so a view's importance is
+Eq. 7, g(v) = sum_i f(s_i, V^o_i) delta(s_i, v) with Eq. 6 f = omega q_i / |V^o_i|, and its
+redundancy r(v) = -g(v). Repeatedly:
+  (1-2) take the view of highest r (lowest g) from a lazy priority queue (heapq of
+        (g, view); a popped entry is recomputed from the current |V^o_i| and pushed back if
+        it grew -- removals only ever shrink |V^o_i|, so g only grows and stored values are
+        lower bounds: the first entry that is still exact is the true minimum);
+  (3)   if removing it would leave a sample that some candidate observed without any
+        remaining view, revert (keep the view for good: coverage only shrinks, so it stays
+        essential) and consider the next;
+  (4)   otherwise remove it: |V^o_i| -= 1 for its samples, which raises f (Eq. 6) of those
+        samples and hence g of every view that sees them (picked up lazily at their next pop);
+  (5)   repeat until the queue is empty: every remaining view is essential for coverage.
+Samples no candidate can see (hidden courtyards, faces under overhangs) are not constrained.
+We stop on coverage alone; the paper's 'or significantly reduce the overall changeability'
+is not used.
+
+Rigs. 'gimbal': the unit of removal is a view and each chosen view is its own stop (the
+gimbal turns between views at one position; such stops are 0 m apart in the tour).
+'five': one stop captures all five orientations, so removing a single view saves no flight.
+The unit of removal is the *station*: its column is the sum of its five views' columns
+(entries = how many of its views see the sample, |V^o_i| counts views), g(station) = the sum
+of its views' g, and a station is removed only if no sample loses its last observing view;
+i.e. a station is kept iff any of its views is needed. All five views of a kept station are
+flown.
+
+Pure and synchronous; stage timings are measured with ``time.perf_counter`` for reports.
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+from scipy import sparse
+
+from planning.candidate_views import candidate_positions, views_at
+from planning.changeability import coverage
+from planning.config import CameraConfig, PlanningConfig, RigConfig
+from planning.priors import face_priors
+from planning.sample import Samples, sample_mesh, sample_triangles
+from planning.scene import Mesh
+from planning.tour import closed_tour
+from planning.view import ViewSet
+from planning.visibility import VisibilityParams, pairs_to_matrix, visibility_pairs
+
+
+@dataclass
+class RemovalResult:
+    """``keep (U,) bool`` units kept; ``cover (N,)`` views per sample among the kept units;
+    ``pops`` queue pops, ``reverts`` removals refused for coverage."""
+
+    keep: np.ndarray
+    cover: np.ndarray
+    pops: int
+    reverts: int
+
+
+@dataclass
+class PriorPath:
+    """The prior path.
+
+    ``views``: chosen views in flying order (``ViewSet``, M views); ``stop (M,)``: stop index of
+    each view (0..S-1, increasing); ``stop_positions (S, 3)`` in flying order; ``home (3,)``;
+    ``length`` metres home -> stops -> home; ``samples`` S_prior; ``vis`` the ``(N, M)`` bool
+    CSR visibility of the chosen views (columns in ``views`` order); ``candidates`` the
+    number of candidate views; ``timings`` seconds per stage; ``stats`` coverage figures."""
+
+    views: ViewSet
+    stop: np.ndarray
+    stop_positions: np.ndarray
+    home: np.ndarray
+    length: float
+    samples: Samples
+    vis: sparse.csr_matrix
+    rig: Literal["five", "gimbal"]
+    candidates: int
+    timings: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, float] = field(default_factory=dict)
+    l_pad: float = 0.0
+
+
+def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) -> RemovalResult:
+    """Supplementary B greedy removal on a ``(N samples, U units)`` matrix of observation
+    counts (bool or int; a view or a station per column) with priors ``q (N,)``."""
+    a = sparse.csc_matrix(units, dtype=np.float64)
+    a.sum_duplicates()
+    n, u = a.shape
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (n,):
+        raise ValueError(f"q must have one value per sample ({n}), got {q.shape}")
+    indptr, indices, data = a.indptr, a.indices, a.data
+    cover = np.asarray(a.sum(axis=1)).ravel()
+    w = omega * q
+    f = np.where(cover > 0, w / np.maximum(cover, 1.0), 0.0)
+    g0 = np.asarray(a.T @ f).ravel()
+    heap = list(zip(g0.tolist(), range(u)))
+    heapq.heapify(heap)
+    state = np.zeros(u, np.int8)  # 0 active, 1 removed, 2 kept for good
+    pops = reverts = 0
+    while heap:
+        g_stored, j = heapq.heappop(heap)
+        pops += 1
+        if state[j]:
+            continue
+        lo, hi = indptr[j], indptr[j + 1]
+        if lo == hi:
+            state[j] = 1
+            continue
+        idx = indices[lo:hi]
+        aj = data[lo:hi]
+        cj = cover[idx]
+        g_now = float(np.dot(aj, w[idx] / cj))
+        if g_now > g_stored + 1e-12 * max(1.0, abs(g_stored)):
+            heapq.heappush(heap, (g_now, j))
+            continue
+        if (cj <= aj).any():
+            state[j] = 2
+            reverts += 1
+            continue
+        cover[idx] = cj - aj
+        state[j] = 1
+    return RemovalResult(state != 1, cover, pops, reverts)
+
+
+def _units_of(views: ViewSet, rig: str) -> tuple[np.ndarray, int]:
+    if rig == "five":
+        _, unit = np.unique(views.station, return_inverse=True)
+        unit = unit.reshape(-1)
+        return unit, int(unit.max()) + 1 if len(unit) else 0
+    if rig == "gimbal":
+        return np.arange(len(views)), len(views)
+    raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")
+
+
+def select_and_tour(samples: Samples, candidates: ViewSet, vis: sparse.csr_matrix, rig: Literal["five", "gimbal"],
+                    home: np.ndarray, omega: float = 3.0, tsp_time_limit_s: float = 2.0) -> PriorPath:
+    """Greedy removal over ``candidates`` with visibility ``vis (N, V)``, then the tour."""
+    if vis.shape != (len(samples), len(candidates)):
+        raise ValueError(f"vis is {vis.shape}, expected ({len(samples)}, {len(candidates)})")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    unit, n_units = _units_of(candidates, rig)
+    if rig == "five":
+        m = sparse.csr_matrix((np.ones(len(candidates)), (np.arange(len(candidates)), unit)), shape=(len(candidates), n_units))
+        a = vis.astype(np.float64) @ m
+    else:
+        a = vis
+    res = greedy_removal(a, samples.prior, omega)
+    chosen = np.flatnonzero(res.keep[unit])
+    timings["removal"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    stop_unit, stop_of_view = np.unique(unit[chosen], return_inverse=True)
+    stop_of_view = stop_of_view.reshape(-1)
+    first = np.zeros(len(stop_unit), np.int64)
+    first[stop_of_view[::-1]] = chosen[::-1]
+    stop_pos = candidates.positions[first]
+    tour = closed_tour(stop_pos, home, tsp_time_limit_s)
+    rank = np.empty(len(stop_unit), np.int64)
+    rank[tour.order] = np.arange(len(stop_unit))
+    view_stop = rank[stop_of_view]
+    seq = np.lexsort((candidates.orientation[chosen], view_stop))
+    chosen = chosen[seq]
+    timings["tour"] = time.perf_counter() - t0
+
+    views = candidates.subset(chosen)
+    vis_chosen = sparse.csr_matrix(sparse.csc_matrix(vis)[:, chosen])
+    cand_cover = coverage(vis)
+    cov = coverage(vis_chosen)
+    observable = cand_cover > 0
+    stats = {
+        "samples": int(len(samples)),
+        "observable": int(observable.sum()),
+        "covered": int((cov > 0).sum()),
+        "coverage_of_observable": float((cov[observable] > 0).mean()) if observable.any() else 1.0,
+        "mean_views_per_sample_candidates": float(cand_cover[observable].mean()) if observable.any() else 0.0,
+        "mean_views_per_sample_chosen": float(cov[observable].mean()) if observable.any() else 0.0,
+        "units_candidates": int(n_units),
+        "units_kept": int(res.keep.sum()),
+        "queue_pops": int(res.pops),
+        "reverts": int(res.reverts),
+    }
+    return PriorPath(
+        views=views,
+        stop=rank[stop_of_view][seq],
+        stop_positions=stop_pos[tour.order],
+        home=np.asarray(home, dtype=np.float64).reshape(3),
+        length=tour.length,
+        samples=samples,
+        vis=vis_chosen,
+        rig=rig,
+        candidates=len(candidates),
+        timings=timings,
+        stats=stats,
+    )
+
+
+def ground_below(mesh: Mesh, xy: np.ndarray) -> np.ndarray:
+    """``(K,)`` z of the highest mesh surface below each xy ``(K, 2)`` (NaN where none)."""
+    import open3d as o3d
+
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    z0 = float(mesh.vertices[:, 2].max()) + 10.0
+    rays = np.zeros((len(xy), 6), np.float32)
+    rays[:, :2] = xy
+    rays[:, 2] = z0
+    rays[:, 5] = -1.0
+    t = mesh.raycasting_scene().cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.where(np.isfinite(t), z0 - t, np.nan)
+
+
+def default_home(mesh: Mesh, spacing: float = 4.0) -> np.ndarray:
+    """Take-off point: the open-sky terrain point nearest the scene's xy centre (terrain
+    sampled at ``spacing`` m; a point is open sky when a vertical ray up from it hits
+    nothing). Falls back to the centre on the lowest surface when the scene has no terrain."""
+    import open3d as o3d
+
+    from planning.config import LABEL_ID
+
+    c = mesh.bounds[:, :2].mean(axis=0)
+    terrain = np.flatnonzero(mesh.face_labels == LABEL_ID["terrain"])
+    normals = mesh.face_normals[terrain]
+    terrain = terrain[normals[:, 2] > 0.5]
+    if len(terrain):
+        pts, _ = sample_triangles(mesh.triangles[terrain], spacing, seed=0)
+        if len(pts) == 0:
+            pts = mesh.triangles[terrain].mean(axis=1)
+        pts = pts[np.argsort(np.linalg.norm(pts[:, :2] - c, axis=1))[:5000]]
+        rays = np.zeros((len(pts), 6), np.float32)
+        rays[:, :3] = pts + [0.0, 0.0, 0.05]
+        rays[:, 5] = 1.0
+        hit = mesh.raycasting_scene().test_occlusions(o3d.core.Tensor(rays)).numpy()
+        free = np.flatnonzero(~hit)
+        if len(free):
+            return pts[free[0]].astype(np.float64)
+    z = ground_below(mesh, c[None])[0]
+    return np.array([c[0], c[1], float(z) if np.isfinite(z) else float(mesh.bounds[0, 2])])
+
+
+def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, rig: RigConfig,
+                    home: np.ndarray | None = None, pad_limit: float | None = None,
+                    on_stage: Callable[[str], None] | None = None) -> PriorPath:
+    """All stages from a T1 mesh: priors, samples, candidate views, visibility, removal, tour.
+
+    ``on_stage(name)`` is called as each stage starts (progress display)."""
+    timings: dict[str, float] = {}
+
+    def stage(name: str) -> float:
+        if on_stage is not None:
+            on_stage(name)
+        return time.perf_counter()
+
+    top = float(mesh.bounds[1, 2])
+    if planning.safe_height_m <= top:
+        raise ValueError(f"safe height {planning.safe_height_m} m is not above the scene's highest point ({top:.1f} m)")
+    t = stage("priors")
+    prior = face_priors(mesh, planning.priors)
+    timings["priors"] = time.perf_counter() - t
+
+    t = stage("samples")
+    samples = sample_mesh(mesh, prior, planning.sample_spacing_m, seed=planning.seed)
+    if len(samples) == 0:
+        raise ValueError("the scene has no upward-facing surface to sample")
+    timings["samples"] = time.perf_counter() - t
+
+    t = stage("candidates")
+    pos, l_pad = candidate_positions(samples.points, planning.safe_height_m, planning.prior_radius_m, rig.tilt_deg,
+                                     seed=planning.seed, pad_limit=pad_limit)
+    candidates = views_at(pos, rig.tilt_deg)
+    timings["candidates"] = time.perf_counter() - t
+
+    t = stage("visibility")
+    scene = mesh.raycasting_scene()
+    si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, VisibilityParams.from_config(planning), scene)
+    vis = pairs_to_matrix(si, vi, len(samples), len(candidates))
+    timings["visibility"] = time.perf_counter() - t
+
+    if home is None:
+        home = default_home(mesh)
+    stage("removal")
+    path = select_and_tour(samples, candidates, vis, rig.kind, np.asarray(home, dtype=np.float64), planning.omega,
+                           planning.tsp_time_limit_s)
+    timings.update(path.timings)
+    timings["total"] = float(sum(timings.values()))
+    path.timings = timings
+    path.l_pad = l_pad
+    path.stats["visible_pairs"] = int(len(si))
+    return path

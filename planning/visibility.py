@@ -1,0 +1,257 @@
+"""Visibility delta(s_i, v_j) (paper Sec. 3.2, Eq. 2) as a sparse sample-by-view matrix.
+
+delta(s, v) = 1 iff all of:
+  1. in the frustum: s projects in front of the camera and inside the image shrunk by
+     ``margin_px`` (undistorted pinhole, ``planning.view`` conventions);
+  2. within range: |s - C| <= ``max_range``;
+  3. incidence: the angle between the sample normal and the ray s -> C is at most
+     ``max_incidence_deg`` (back faces are never seen);
+  4. not occluded: the segment from s (offset 5 cm toward the camera) to C hits nothing in
+     the ray-casting scene (open3d ``RaycastingScene.test_occlusions``).
+
+Only samples inside a view's footprint are examined. Views are grouped by position (the five
+views of a station share one); the footprint of a group is the xy bounding box of its views'
+frusta cut by the slab [min z, max z] of the samples (the eight points where the four corner
+rays cross the two planes, or the range disc where a ray does not reach the slab within
+``max_range``). Samples are bucketed in an xy grid sorted by cell, so each footprint row is a
+contiguous index range; the candidate (sample, position) pairs are expanded vectorised, tested
+for range and incidence once per position, then for the frustum of each view at it; one
+occlusion ray per surviving (sample, position) pair serves all views there. Work is chunked
+(``chunk_pairs`` candidate pairs at a time), each chunk one batched ray cast.
+
+Pure: arrays in, ``scipy.sparse.csr_matrix`` out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from planning.config import CameraConfig, PlanningConfig
+from planning.view import ViewSet
+
+
+@dataclass(frozen=True)
+class VisibilityParams:
+    """Limits of delta(s, v): range (m), incidence (deg), image margin (px)."""
+
+    max_range: float = 300.0
+    max_incidence_deg: float = 75.0
+    margin_px: float = 0.0
+
+    @classmethod
+    def from_config(cls, planning: PlanningConfig) -> "VisibilityParams":
+        return cls(planning.max_range_m, planning.max_incidence_deg, planning.image_margin_px)
+
+
+def _check_inputs(points: np.ndarray, normals: np.ndarray, views: ViewSet) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"sample points must be (N, 3), got {pts.shape}")
+    if nrm.shape != pts.shape:
+        raise ValueError(f"sample normals {nrm.shape} must match points {pts.shape}")
+    if not (np.isfinite(pts).all() and np.isfinite(nrm).all()):
+        raise ValueError("sample points and normals must be finite")
+    if not isinstance(views, ViewSet):
+        raise TypeError(f"views must be a ViewSet, got {type(views).__name__}")
+    if not np.isfinite(views.positions).all() or not np.isfinite(views.rotations).all():
+        raise ValueError("view positions and rotations must be finite")
+    return pts, nrm
+
+
+def _position_groups(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group views sharing a position (1 mm): ``(G, 3)`` group positions and ``(G, K)`` view
+    indices (-1 padded)."""
+    key = np.round(positions * 1000.0).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    counts = np.bincount(inv)
+    k = int(counts.max())
+    slot = np.arange(len(inv)) - np.repeat(np.cumsum(counts) - counts, counts)
+    table = np.full((len(counts), k), -1, np.int64)
+    table[inv[order], slot] = order
+    return positions[first], table
+
+
+def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: float, params: VisibilityParams) -> np.ndarray:
+    """``(V, 4)`` xy boxes (xmin, ymin, xmax, ymax) holding every point of each frustum with
+    z in [zlo, zhi] within range."""
+    cx, cy = camera.principal
+    m = params.margin_px
+    us = np.array([-0.5 + m, camera.width - 0.5 - m])
+    vs = np.array([-0.5 + m, camera.height - 0.5 - m])
+    uu, vv = np.meshgrid(us, vs)
+    d_cam = np.stack([(uu.ravel() - cx) / camera.focal_x, (vv.ravel() - cy) / camera.focal_y, np.ones(4)], axis=1)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    dirs = np.einsum("vij,kj->vki", views.rotations, d_cam)  # (V, 4, 3)
+    c = views.positions
+    r = params.max_range
+    dz = dirs[:, :, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = (zhi - c[:, None, 2]) / dz
+        t_lo = (zlo - c[:, None, 2]) / dz
+    reach = (dz < -1e-9) & (t_lo <= r)
+    exact = reach.all(axis=1) & (c[:, 2] > zhi)
+    p_hi = c[:, None, :2] + np.clip(t_hi, 0, r)[:, :, None] * dirs[:, :, :2]
+    p_lo = c[:, None, :2] + np.clip(t_lo, 0, r)[:, :, None] * dirs[:, :, :2]
+    pts = np.concatenate([p_hi, p_lo], axis=1)
+    box = np.concatenate([pts.min(axis=1), pts.max(axis=1)], axis=1)
+    # conservative where a corner ray does not reach the slab within range: the range disc
+    disc = np.concatenate([c[:, :2] - r, c[:, :2] + r], axis=1)
+    box[~exact] = disc[~exact]
+    return box
+
+
+def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
+                     params: VisibilityParams = VisibilityParams(), scene=None,
+                     chunk_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """All visible (sample, view) pairs: two ``(P,) int64`` arrays (sample index, view index).
+
+    ``scene``: an open3d ``RaycastingScene`` of the occluders (``Mesh.raycasting_scene()``);
+    ``None`` skips the occlusion test (conditions 1-3 only)."""
+    pts, nrm = _check_inputs(points, normals, views)
+    n, nv = len(pts), len(views)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if n == 0 or nv == 0:
+        return empty
+    zlo, zhi = float(pts[:, 2].min()), float(pts[:, 2].max())
+    gpos, gviews = _position_groups(views.positions)
+    ng, k_slots = gviews.shape
+    vbox = _footprint_boxes(views, camera, zlo, zhi, params)
+    valid = gviews >= 0
+    safe = np.where(valid, gviews, 0)
+    gbox = np.where(valid[:, :, None], vbox[safe], np.nan)
+    gbox = np.concatenate([np.nanmin(gbox[:, :, :2], axis=1), np.nanmax(gbox[:, :, 2:], axis=1)], axis=1)
+
+    # xy grid of samples, sorted by cell id (row-major)
+    lo = pts[:, :2].min(axis=0)
+    ext = np.maximum(pts[:, :2].max(axis=0) - lo, 1e-6)
+    cell = float(np.clip(math.sqrt(ext[0] * ext[1] / n) * 4.0, 1.0, 50.0))
+    ncol = int(ext[0] // cell) + 1
+    nrow = int(ext[1] // cell) + 1
+    cidx = ((pts[:, :2] - lo) // cell).astype(np.int64)
+    cid = cidx[:, 1] * ncol + cidx[:, 0]
+    order = np.argsort(cid, kind="stable")
+    cell_start = np.searchsorted(cid[order], np.arange(nrow * ncol + 1))
+    pts_s, nrm_s = pts[order], nrm[order]
+
+    ix0 = np.clip(np.floor((gbox[:, 0] - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
+    ix1 = np.clip(np.floor((gbox[:, 2] - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
+    iy0 = np.clip(np.floor((gbox[:, 1] - lo[1]) / cell), 0, nrow - 1).astype(np.int64)
+    iy1 = np.clip(np.floor((gbox[:, 3] - lo[1]) / cell), 0, nrow - 1).astype(np.int64)
+    outside = (gbox[:, 2] < lo[0]) | (gbox[:, 0] > lo[0] + ext[0]) | (gbox[:, 3] < lo[1]) | (gbox[:, 1] > lo[1] + ext[1])
+    nrows_g = np.where(outside, 0, iy1 - iy0 + 1)
+    seg_g = np.repeat(np.arange(ng), nrows_g)
+    seg_y = iy0[seg_g] + (np.arange(len(seg_g)) - np.repeat(np.cumsum(nrows_g) - nrows_g, nrows_g))
+    seg_b = cell_start[seg_y * ncol + ix0[seg_g]]
+    seg_e = cell_start[seg_y * ncol + ix1[seg_g] + 1]
+    seg_n = seg_e - seg_b
+    per_group = np.bincount(seg_g, weights=seg_n, minlength=ng)
+
+    rot_key = np.round(views.rotations.reshape(nv, 9) * 1e6).astype(np.int64)
+    urot_key, rot_id = np.unique(rot_key, axis=0, return_inverse=True)
+    rot_id = rot_id.reshape(-1)
+    n_rot = len(urot_key)
+    urot = np.zeros((n_rot, 3, 3))
+    urot[rot_id] = views.rotations
+
+    # frustum as linear tests on camera coordinates (no division): a_u z <= x <= b_u z, same for y
+    pcx, pcy = camera.principal
+    m = params.margin_px
+    au, bu = (-0.5 + m - pcx) / camera.focal_x, (camera.width - 0.5 - m - pcx) / camera.focal_x
+    av, bv = (-0.5 + m - pcy) / camera.focal_y, (camera.height - 0.5 - m - pcy) / camera.focal_y
+    cos_inc = math.cos(math.radians(params.max_incidence_deg))
+    r2 = params.max_range ** 2
+    slot_rot = np.where(gviews >= 0, rot_id[np.maximum(gviews, 0)], -1)  # (G, K)
+    px, py, pz = (np.ascontiguousarray(pts_s[:, i]) for i in range(3))
+    nx, ny, nz = (np.ascontiguousarray(nrm_s[:, i]) for i in range(3))
+    gx, gy, gz = (np.ascontiguousarray(gpos[:, i]) for i in range(3))
+
+    out_s: list[np.ndarray] = []
+    out_v: list[np.ndarray] = []
+    # chunks of whole groups, about chunk_pairs candidate pairs each
+    csum = np.cumsum(per_group)
+    cuts = np.searchsorted(csum, np.arange(1, int(csum[-1] // chunk_pairs) + 1) * float(chunk_pairs)) + 1
+    starts = np.unique(np.concatenate([[0], np.clip(cuts, 0, ng), [ng]]))
+    seg_start_of_group = np.searchsorted(seg_g, np.arange(ng + 1))
+    for a, b in zip(starts[:-1], starts[1:]):
+        s0, s1 = seg_start_of_group[a], seg_start_of_group[b]
+        ln = seg_n[s0:s1]
+        tot = int(ln.sum())
+        if tot == 0:
+            continue
+        off = np.cumsum(ln) - ln
+        ps = np.repeat(seg_b[s0:s1] - off, ln) + np.arange(tot)  # sorted sample index
+        pg = np.repeat(seg_g[s0:s1], ln)
+        # rel = sample - camera
+        rx, ry, rz = px[ps] - gx[pg], py[ps] - gy[pg], pz[ps] - gz[pg]
+        dist2 = rx * rx + ry * ry + rz * rz
+        cosang = -(rx * nx[ps] + ry * ny[ps] + rz * nz[ps])
+        keep = np.flatnonzero((dist2 <= r2) & (dist2 > 1e-12) & (cosang >= cos_inc * np.sqrt(dist2)))
+        if len(keep) == 0:
+            continue
+        ps, pg, rx, ry, rz = ps[keep], pg[keep], rx[keep], ry[keep], rz[keep]
+        inside = np.zeros((len(ps), k_slots), bool)
+        for k in range(k_slots):
+            rk = slot_rot[a:b, k]
+            uniform = rk.min() == rk.max()
+            rid = None if uniform else slot_rot[pg, k]
+            for u in ([int(rk[0])] if uniform else np.unique(rid)):
+                if u < 0:
+                    continue
+                sel = slice(None) if uniform else np.flatnonzero(rid == u)
+                R = urot[u]
+                x, y, z = rx[sel], ry[sel], rz[sel]
+                cx_ = x * R[0, 0] + y * R[1, 0] + z * R[2, 0]
+                cy_ = x * R[0, 1] + y * R[1, 1] + z * R[2, 1]
+                cz_ = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
+                inside[sel, k] = (cz_ > 1e-6) & (cx_ >= au * cz_) & (cx_ <= bu * cz_) & (cy_ >= av * cz_) & (cy_ <= bv * cz_)
+        anyin = np.flatnonzero(inside.any(axis=1))
+        if len(anyin) == 0:
+            continue
+        ps, pg, inside = ps[anyin], pg[anyin], inside[anyin]
+        if scene is not None:
+            d = -np.stack([rx[anyin], ry[anyin], rz[anyin]], axis=1).astype(np.float32)
+            occ = _occluded(scene, pts_s[ps], d, nrm_s[ps])
+            ps, pg, inside = ps[~occ], pg[~occ], inside[~occ]
+        pi, ki = np.nonzero(inside)
+        out_s.append(order[ps[pi]])
+        out_v.append(gviews[pg[pi], ki])
+    if not out_s:
+        return empty
+    return np.concatenate(out_s), np.concatenate(out_v)
+
+
+def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``(P,)`` True where the segment from sample s toward the camera at s + d is blocked
+    (the segment starts 5 cm toward the camera and 1 cm off the surface)."""
+    import open3d as o3d
+
+    d = d.astype(np.float32)
+    step = d * (0.05 / np.sqrt(np.einsum("ij,ij->i", d, d)))[:, None] + 0.01 * n.astype(np.float32)
+    rays = np.empty((len(s), 6), np.float32)
+    rays[:, :3] = s
+    rays[:, :3] += step
+    rays[:, 3:] = d
+    rays[:, 3:] -= step
+    return scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0).numpy()
+
+
+def visibility_matrix(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
+                      params: VisibilityParams = VisibilityParams(), scene=None) -> sparse.csr_matrix:
+    """delta as a ``(N samples, V views)`` boolean CSR matrix (see ``visibility_pairs``)."""
+    si, vi = visibility_pairs(points, normals, views, camera, params, scene)
+    return pairs_to_matrix(si, vi, len(points), len(views))
+
+
+def pairs_to_matrix(si: np.ndarray, vi: np.ndarray, n_rows: int, n_cols: int, dtype=bool) -> sparse.csr_matrix:
+    """CSR matrix with ones at (si, vi); duplicates are summed (``dtype`` int) or or-ed (bool)."""
+    data = np.ones(len(si), np.int32)
+    mat = sparse.csr_matrix((data, (si, vi)), shape=(n_rows, n_cols))
+    mat.sum_duplicates()
+    return mat.astype(dtype)

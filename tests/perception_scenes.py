@@ -1,0 +1,60 @@
+"""Tiny in-memory T1 / T2 scenes for the perception tests: a ground square with a
+non-repeating noise texture and textured boxes (buildings), built straight into
+``planning.scene.Mesh`` (no files)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planning.config import LABEL_ID
+from planning.scene import Material, Mesh
+
+
+def _texture(seed: int, n: int = 512) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    tex = np.zeros((n, n, 3), np.float32)
+    for k, amp in ((3, 0.5), (9, 0.3), (31, 0.2)):
+        noise = rng.random((n, n, 3)).astype(np.float32)
+        tex += amp * cv2.GaussianBlur(noise, (0, 0), k / 3.0)
+    tex = (tex - tex.min()) / (tex.max() - tex.min())
+    return (40 + 190 * tex).astype(np.uint8)
+
+
+def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> Mesh:
+    """Ground of side ``size`` (a 16 x 16 grid) plus boxes ``(cx, cy, sx, sy, h)``; UVs
+    are a planar xy projection onto one 512 px noise texture (walls streak vertically),
+    roofs get a second texture so they are not uniform."""
+    import trimesh
+
+    verts, faces, labels, mats, objs = [], [], [], [], []
+    g = trimesh.creation.box((size, size, 1.0))
+    g = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(g.vertices, g.faces, size / 8.0))
+    g.apply_translation((0, 0, -0.5))
+    parts = [(g, LABEL_ID["terrain"], 0)]
+    for cx, cy, sx, sy, h in boxes:
+        b = trimesh.creation.box((sx, sy, h))
+        b.apply_translation((cx, cy, h / 2.0))
+        parts.append((b, LABEL_ID["building"], 1))
+    off = 0
+    for i, (m, lab, mat) in enumerate(parts):
+        verts.append(np.asarray(m.vertices, float))
+        faces.append(np.asarray(m.faces) + off)
+        labels.append(np.full(len(m.faces), lab, np.int8))
+        mats.append(np.full(len(m.faces), mat, np.int32))
+        objs.append(np.full(len(m.faces), i, np.int32))
+        off += len(m.vertices)
+    v = np.concatenate(verts)
+    if jitter:
+        v = v + np.random.default_rng(seed + 1).normal(0, jitter, v.shape)
+    # planar uv: one texture over the whole square; walls get a height-mixed coordinate
+    uv = np.stack([(v[:, 0] + 0.37 * v[:, 2]) / size + 0.5, (v[:, 1] + 0.61 * v[:, 2]) / size + 0.5], axis=1)
+    return Mesh(
+        vertices=v, faces=np.concatenate(faces).astype(np.int32), face_labels=np.concatenate(labels),
+        face_material=np.concatenate(mats), uv=uv.astype(np.float32),
+        vertex_colors=np.ones((len(v), 4), np.float32),
+        materials=[Material("terrain", np.ones(4, np.float32), _texture(seed)),
+                   Material("building", np.array([0.9, 0.85, 0.8, 1.0], np.float32), _texture(seed + 7))],
+        face_object=np.concatenate(objs), object_names=[f"obj{i}" for i in range(len(parts))],
+    )

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+from scipy import sparse
+
+from mission.config import load_config
+from planning.changeability import (changeability_sv, coverage, prior_changeability, prior_importance, realtime_gain,
+                                    redundancy, visited_count)
+from planning.prior_path import greedy_removal, plan_prior_path
+from planning.scene import load_bundle
+from planning.tour import closed_tour, open_path
+from planning.visibility import VisibilityParams, visibility_matrix
+
+
+def test_changeability_equations():
+    # samples x views: v0 sees s0, s1; v1 sees s1, s2; v2 sees s2
+    vis = sparse.csr_matrix(np.array([[1, 0, 0], [1, 1, 0], [0, 1, 1]], bool))
+    q = np.array([0.1, 0.2, 1.0])
+    assert np.array_equal(coverage(vis), [1, 2, 2])
+    f = prior_changeability(q, coverage(vis), omega=3.0)  # Eq. 6
+    assert np.allclose(f, [0.3, 0.3, 1.5])
+    assert np.allclose(prior_importance(vis, f), [0.6, 1.8, 1.5])  # Eq. 7
+    assert np.allclose(redundancy(vis, q), [-0.6, -1.8, -1.5])
+    assert np.allclose(changeability_sv(q, [1, 1, 0], visited=False), [0.3, 0.6, 0.0])  # Eq. 4
+    assert np.allclose(changeability_sv(q, [1, 1, 0], visited=True, gamma=2.0), [-2, -2, 0])
+    # Eqs. 8-9 as read: v0 visited; the gain of v1 counts s1 (seen once) and s2 (never)
+    n = visited_count(vis, [0])
+    assert np.array_equal(n, [1, 1, 0])
+    g = realtime_gain(vis, q, n, omega=3.0, gamma=2.0)
+    assert np.allclose(g, [(0.3 - 2) + (0.6 - 2), (0.6 - 2) + 3.0, 3.0])
+    assert g[2] > g[1] > g[0]  # the never-seen sample ranks v2 first, the visited view v0 last
+    with pytest.raises(ValueError, match="one entry per sample"):
+        realtime_gain(vis, q[:2], n[:2])
+
+
+def test_greedy_removal_keeps_coverage_and_drops_redundant_views():
+    # A {0,1}, B {1,2}, C {2,3}, D {0,1,2,3}; sample 4 unobservable
+    a = np.zeros((5, 4), bool)
+    a[[0, 1], 0] = a[[1, 2], 1] = a[[2, 3], 2] = True
+    a[:4, 3] = True
+    res = greedy_removal(sparse.csr_matrix(a), np.full(5, 0.05), omega=3.0)
+    assert res.keep.tolist() == [False, False, False, True]
+    assert np.array_equal(res.cover, [1, 1, 1, 1, 0])
+    assert res.reverts == 1
+    # a view that alone sees a sample is never removed
+    b = np.array([[1, 1], [0, 1]], bool)
+    assert greedy_removal(sparse.csr_matrix(b), np.ones(2)).keep.tolist() == [False, True]
+
+
+@pytest.mark.parametrize("rig", ["five", "gimbal"])
+def test_prior_path_keeps_full_coverage_and_removes_views(box_bundle, rig):
+    cfg = load_config()
+    cfg.rig.kind = rig
+    cfg.planning.sample_spacing_m = 4.0
+    m = load_bundle(box_bundle).t1
+    path = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
+    st = path.stats
+    assert 0 < len(path.views) < path.candidates / 5
+    assert st["observable"] > 0.9 * st["samples"]
+    assert st["covered"] == st["observable"] and st["coverage_of_observable"] == 1.0
+    # independent check: recompute the chosen views' visibility from scratch
+    vis = visibility_matrix(path.samples.points, path.samples.normals, path.views, cfg.camera,
+                            VisibilityParams.from_config(cfg.planning), m.raycasting_scene())
+    assert (coverage(vis) > 0).sum() == st["observable"]
+    assert (vis != path.vis).nnz == 0
+    # the tour visits every stop exactly once; stops in flying order
+    assert np.all(np.diff(path.stop) >= 0) and path.stop.max() + 1 == len(path.stop_positions)
+    if rig == "five":
+        assert len(path.views) == 5 * len(path.stop_positions)
+        assert len(np.unique(path.views.station)) == len(path.stop_positions)
+    else:
+        assert len(path.views) == len(path.stop_positions)
+    route = np.vstack([path.home, path.stop_positions, path.home])
+    assert path.length == pytest.approx(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
+    assert set(path.timings) >= {"priors", "samples", "candidates", "visibility", "removal", "tour", "total"}
+
+
+def test_tour_visits_every_stop_once():
+    rng = np.random.default_rng(2)
+    ang = rng.permutation(np.linspace(0, 2 * np.pi, 40, endpoint=False))
+    pts = np.c_[100 * np.cos(ang), 100 * np.sin(ang), np.full(40, 120.0)]
+    home = np.array([100.0, 0.0, 120.0])
+    t = closed_tour(pts, home, time_limit_s=0.3)
+    assert sorted(t.order.tolist()) == list(range(40))
+    assert t.length < 2 * np.pi * 100 * 1.01  # the circle, not a zig-zag
+    # open path from one end of a line: visits in order, no return leg
+    line = np.c_[rng.permutation(np.arange(1, 21)) * 10.0, np.zeros(20), np.zeros(20)]
+    p = open_path(line, np.zeros(3), None, time_limit_s=0.2)
+    assert np.array_equal(line[p.order, 0], np.arange(1, 21) * 10.0)
+    assert p.length == pytest.approx(200.0)
+    q = open_path(line, np.zeros(3), np.zeros(3), time_limit_s=0.2)
+    assert sorted(q.order.tolist()) == list(range(20)) and q.length == pytest.approx(400.0)
+    assert closed_tour(np.zeros((0, 3)), home).length == 0.0
+    with pytest.raises(ValueError, match=r"\(M, 3\)"):
+        closed_tour(np.zeros((3, 2)), home)

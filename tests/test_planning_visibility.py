@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from planning.config import CameraConfig
+from planning.scene import Material, Mesh, load_bundle
+from planning.view import ViewSet, orientation_rotations, project, rotation_from_heading_tilt
+from planning.visibility import VisibilityParams, visibility_matrix
+from planning.sample import sample_mesh
+from planning.candidate_views import candidate_views
+
+CAM = CameraConfig()
+
+
+def wall_mesh() -> Mesh:
+    """Ground square of 200 m and a wall 2 m thick, 60 m tall, along x = 0."""
+    v = [[-100, -100, 0], [100, -100, 0], [100, 100, 0], [-100, 100, 0]]
+    f = [[0, 1, 2], [0, 2, 3]]
+    x0, x1, y0, y1, h = -1.0, 1.0, -60.0, 60.0, 60.0
+    b = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, h], [x1, y0, h], [x1, y1, h], [x0, y1, h]])
+    bf = np.array([[4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]) + 4
+    verts = np.vstack([v, b]).astype(float)
+    faces = np.vstack([f, bf]).astype(np.int32)
+    n = len(faces)
+    return Mesh(verts, faces, np.r_[np.zeros(2), np.full(10, 6)].astype(np.int8), np.zeros(n, np.int32),
+                np.full((len(verts), 2), np.nan, np.float32), np.ones((len(verts), 4), np.float32),
+                [Material("m", np.ones(4, np.float32))], np.r_[np.zeros(2), np.ones(10)].astype(np.int32), ["terrain", "building"])
+
+
+def nadir_views(positions):
+    pos = np.asarray(positions, float)
+    return ViewSet(pos, np.repeat(orientation_rotations(30.0)[:1], len(pos), axis=0), np.zeros(len(pos)),
+                   np.arange(len(pos)), np.zeros(len(pos)))
+
+
+def test_sample_hidden_behind_a_wall_is_not_visible():
+    mesh = wall_mesh()
+    pts = np.array([[-5.0, 0.0, 0.0], [60.0, 0.0, 0.0]])
+    nrm = np.array([[0, 0, 1.0], [0, 0, 1.0]])
+    views = nadir_views([[40.0, 0.0, 120.0], [-40.0, 0.0, 120.0]])
+    vis = visibility_matrix(pts, nrm, views, CAM, VisibilityParams(), mesh.raycasting_scene()).toarray()
+    assert vis.dtype == bool and vis.shape == (2, 2)
+    # west of the wall: hidden from the east camera (ray passes x = 0 at z = 13 m < 60 m), seen from the west
+    assert not vis[0, 0] and vis[0, 1]
+    assert vis[1, 0]
+    # without occluders both are in the frustum of the east camera
+    assert visibility_matrix(pts, nrm, views, CAM, VisibilityParams()).toarray()[0, 0]
+
+
+def brute_force(points, normals, views, cam, params):
+    out = np.zeros((len(points), len(views)), bool)
+    for j in range(len(views)):
+        uv, z = project(points, views.positions[j], views.rotations[j], cam)
+        m = params.margin_px
+        ok = (z > 0) & (uv[:, 0] >= -0.5 + m) & (uv[:, 0] <= cam.width - 0.5 - m) & (uv[:, 1] >= -0.5 + m) & (uv[:, 1] <= cam.height - 0.5 - m)
+        d = views.positions[j] - points
+        dist = np.linalg.norm(d, axis=1)
+        cosang = np.einsum("ij,ij->i", d, normals) / dist
+        ok &= (dist <= params.max_range) & (cosang >= np.cos(np.radians(params.max_incidence_deg)))
+        out[:, j] = ok
+    return out
+
+
+def test_footprint_culling_matches_brute_force(box_bundle):
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 4.0)
+    rng = np.random.default_rng(0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0)
+    # prior views plus free orientations (the general path)
+    free = ViewSet(rng.uniform([-80, -80, 60], [80, 80, 130], (40, 3)),
+                   rotation_from_heading_tilt(rng.uniform(0, 360, 40), rng.uniform(0, 60, 40)), -np.ones(40), np.arange(40) + 10**6,
+                   np.ones(40))
+    views = ViewSet.concat([v.subset(np.arange(0, len(v), 7)), free])
+    params = VisibilityParams(max_range=170.0, max_incidence_deg=70.0, margin_px=20.0)
+    got = visibility_matrix(s.points, s.normals, views, CAM, params).toarray()
+    ref = brute_force(s.points, s.normals, views, CAM, params)
+    assert got.sum() > 1000
+    assert np.array_equal(got, ref)
+
+
+def test_bad_inputs():
+    views = nadir_views([[0, 0, 100.0]])
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        visibility_matrix(np.zeros((4, 2)), np.zeros((4, 2)), views, CAM)
+    with pytest.raises(ValueError, match="must match"):
+        visibility_matrix(np.zeros((4, 3)), np.zeros((3, 3)), views, CAM)
+    with pytest.raises(ValueError, match="finite"):
+        visibility_matrix(np.full((1, 3), np.nan), np.zeros((1, 3)), views, CAM)
+    assert visibility_matrix(np.zeros((0, 3)), np.zeros((0, 3)), views, CAM).shape == (0, 1)
