@@ -107,6 +107,42 @@ def lp_bound(a, time_limit: float) -> tuple[float, str]:
     return float("nan"), f"status {res.status}: {res.message}"
 
 
+def realtime_step(mesh: Mesh, cfg, path) -> None:
+    """Time of the calls the online planner makes per step: hull samples (q = 1), real-time
+    candidate views (5 m radius) around a 30 x 30 x 25 m target at the scene centre, and
+    delta for (a) 300 of those views x the hull samples, (b) all of them x hull + prior samples
+    within 150 m."""
+    from planning.candidate_views import candidate_views
+    from planning.sample import Samples, sample_hull
+    from planning.view import SOURCE_REALTIME
+    from planning.visibility import VisibilityParams, visibility_matrix
+
+    c = mesh.bounds[:, :2].mean(axis=0)
+    corners = np.array([[x, y, z] for x in (-15, 15) for y in (-15, 15) for z in (0, 25)], float) + [c[0], c[1], 0.0]
+    scene = mesh.raycasting_scene()
+    params = VisibilityParams.from_config(cfg.planning)
+    t0 = time.perf_counter()
+    hull = sample_hull(corners, 1.5)
+    views = candidate_views(corners, cfg.planning.safe_height_m, cfg.planning.realtime_radius_m, cfg.rig.tilt_deg,
+                            seed=1, source=SOURCE_REALTIME)
+    t1 = time.perf_counter()
+    sub = views.subset(np.arange(min(300, len(views))))
+    reps = 5
+    t2 = time.perf_counter()
+    for _ in range(reps):
+        vis_a = visibility_matrix(hull.points, hull.normals, sub, cfg.camera, params, scene)
+    t3 = time.perf_counter()
+    near = np.linalg.norm(path.samples.points[:, :2] - c, axis=1) < 150.0
+    both = Samples.concat([hull, path.samples.subset(np.flatnonzero(near))])
+    t4 = time.perf_counter()
+    vis_b = visibility_matrix(both.points, both.normals, views, cfg.camera, params, scene)
+    t5 = time.perf_counter()
+    print(f"\n== real-time step (target hull 30x30x25 m): {len(hull)} hull samples, {len(views)} candidate views "
+          f"(sampling + views {1000 * (t1 - t0):.0f} ms)")
+    print(f"  delta(300 views x hull samples): {1000 * (t3 - t2) / reps:.1f} ms ({vis_a.nnz} pairs)")
+    print(f"  delta({len(views)} views x {len(both)} hull + prior samples): {1000 * (t5 - t4):.0f} ms ({vis_b.nnz} pairs)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.4, 0.8, 2.0], help="city areas in km^2")
@@ -116,8 +152,6 @@ def main() -> None:
     ap.add_argument("--lp-time", type=float, default=120.0, help="HiGHS time limit per city (s)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-
-    from scipy import sparse
 
     from mission.config import load_config
     from planning.prior_path import plan_prior_path
@@ -131,7 +165,8 @@ def main() -> None:
           f"hfov {cfg.camera.hfov_deg} deg")
     for area in args.sizes:
         mesh, source = city_mesh(area, args.seed)
-        plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig) if area == args.sizes[0] else None  # warm-up (imports)
+        if area == args.sizes[0]:  # warm-up: imports and first calls of open3d / OR-Tools, not timed
+            plan_prior_path(box_city(150.0, 1), cfg.planning, cfg.camera, cfg.rig)
         t0 = time.perf_counter()
         path = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig)
         wall = time.perf_counter() - t0
@@ -143,28 +178,14 @@ def main() -> None:
               f"tour {path.length:.0f} m, queue pops {st['queue_pops']}")
         print("  time " + ", ".join(f"{k} {v:.2f}s" for k, v in tm.items() if k != "total") + f" | total {wall:.2f}s")
         if not args.no_lp:
-            # rebuild the candidate-unit matrix the removal saw
-            from planning.candidate_views import candidate_positions, views_at
-            from planning.priors import face_priors
-            from planning.prior_path import _units_of
-            from planning.sample import sample_mesh
-            from planning.visibility import VisibilityParams, pairs_to_matrix, visibility_pairs
-
-            p = cfg.planning
-            samples = sample_mesh(mesh, face_priors(mesh, p.priors), p.sample_spacing_m, seed=p.seed)
-            pos, _ = candidate_positions(samples.points, p.safe_height_m, p.prior_radius_m, cfg.rig.tilt_deg, seed=p.seed)
-            cands = views_at(pos, cfg.rig.tilt_deg)
-            si, vi = visibility_pairs(samples.points, samples.normals, cands, cfg.camera, VisibilityParams.from_config(p),
-                                      mesh.raycasting_scene())
-            unit, nu = _units_of(cands, args.rig)
-            a = pairs_to_matrix(si, unit[vi], len(samples), nu)
             t1 = time.perf_counter()
-            bound, status = lp_bound(a, args.lp_time)
+            bound, status = lp_bound(path.units, args.lp_time)
             ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
             print(f"  LP lower bound {bound:.1f} units ({status}, {time.perf_counter() - t1:.1f}s): "
                   f"chosen / bound = {ratio:.3f}")
-
-
+        if area == args.sizes[0]:
+            realtime_step(mesh, cfg, path)
+        sys.stdout.flush()
 
 if __name__ == "__main__":
     main()

@@ -157,6 +157,32 @@ def console(
     _run(run_console, config, result=result)
 
 
+@app.command("command")
+def operator_command(
+    name: str = typer.Argument(..., help="start | pause | resume | abort (abort = return to launch)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML (bus endpoints, console token)"),
+    yes: bool = typer.Option(False, "--yes", help="do not ask for confirmation"),
+) -> None:
+    """Send an operator command to the running controller over Zenoh and show its outcome."""
+    from mission.bus import BusError, send_operator_command
+    from mission.config import load_config
+
+    cfg = _run(load_config, config)
+    if not yes and not typer.confirm(f"send '{name}' to the vehicle?"):
+        raise typer.Exit(1)
+    try:
+        cmd, ack = send_operator_command(cfg.bus, name, token=cfg.console.token)
+    except BusError as exc:
+        _fail(exc)
+    if ack is None:
+        err.print(f"[yellow]no acknowledgement for '{name}' (id {cmd.id}) within the timeout[/]")
+        raise typer.Exit(1)
+    style = "green" if ack.accepted else "red"
+    Console().print(f"[{style}]{name}: {'accepted' if ack.accepted else 'refused'}[/] state={ack.state} {ack.message or ''}")
+    if not ack.accepted:
+        raise typer.Exit(1)
+
+
 def main() -> None:
     app()
 

@@ -8,6 +8,7 @@
       path.geojson                   the flown trajectory, WGS84 LineString(s)
       frames/                        every frame: JPEG, T1 render, diff-mask PNG, JSON sidecar
       log.jsonl                      every decision, append-only
+      site.json                      optional extra: the site from above (mission.bus.SiteInfo)
 
 Durability: ``log.jsonl`` gets one JSON object per line, flushed and fsynced per record,
 so a crash loses at most the line being written; ``replay`` skips such a truncated last

@@ -89,7 +89,6 @@ def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:
         home = np.asarray(cfg.vehicle.home_enu, dtype=np.float64) if cfg.vehicle.home_enu is not None else default_home(mesh)
         check_envelope(cfg, home, float(mesh.bounds[1, 2]))
         fence = geofence_polygon(mesh.vertices[:, :2], cfg.vehicle.geofence_margin_m)
-        done = {"n": 1}
         progress.update(task, completed=1)
 
         def on_stage(name: str) -> None:
@@ -115,7 +114,6 @@ def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:
         write_json(out / "path.geojson", path_geojson(path.views, path.stop, path.stop_positions, path.home, bundle.geo, path.length))
         plot_topdown(path, out / "prior_path.png", fence)
         progress.update(task, description="done", completed=len(stages))
-        del done
     log("plan_done", files=sorted(p.name for p in out.iterdir()), mission_items=len(items))
     console.print(f"[bold green]prior path[/]: {len(path.views)} views at {len(path.stop_positions)} stops "
                   f"(of {path.candidates} candidates), {path.length:.0f} m, planned in {path.timings['total']:.2f} s -> {out}")

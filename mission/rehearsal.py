@@ -88,7 +88,8 @@ def _camera_for(bundle, cfg: RevisitConfig):
         from mission.world.realism import SimulatedCamera, get_profile
     except ImportError:
         return _FallbackCamera(bundle.t2, cfg.camera, bundle.t2_lighting, cfg.simulation)
-    return SimulatedCamera(bundle.t2, cfg.camera, get_profile(cfg.simulation.realism_profile), cfg.simulation)
+    return SimulatedCamera(bundle.t2, cfg.camera, get_profile(cfg.simulation.realism_profile), cfg.simulation,
+                           lighting=bundle.t2_lighting)
 
 
 def _cap_field(cap, *names):

@@ -39,7 +39,6 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from mission.errors import RevisitError
 from mission.mission_items import (
-    MISSION_TYPE_FENCE,
     MISSION_TYPE_MISSION,
     MissionItem,
     fence_polygon,
@@ -171,6 +170,7 @@ class Vehicle:
         self._param = ParamAsync(system)
         self._state = VehicleState(time_s=time.monotonic(), connected=True)
         self._known_total = -1
+        self._transfer_lock = asyncio.Lock()  # one mission transfer at a time (MAVSDK answers BUSY otherwise)
         self._changed = asyncio.Event()
         self._listeners: set[asyncio.Queue[VehicleState]] = set()
         self._tasks: list[asyncio.Task[None]] = []
@@ -370,6 +370,12 @@ class Vehicle:
 
     async def _transfer(self, what: str, sent: list[MissionItem], upload: Callable[[list[_RawItem]], Awaitable[Any]],
                         verify: bool, attempts: int, download: Callable[[], Awaitable[Any]]) -> None:
+        async with self._transfer_lock:
+            await self._transfer_locked(what, sent, upload, verify, attempts, download)
+
+    async def _transfer_locked(self, what: str, sent: list[MissionItem],
+                               upload: Callable[[list[_RawItem]], Awaitable[Any]], verify: bool, attempts: int,
+                               download: Callable[[], Awaitable[Any]]) -> None:
         last: VehicleError | None = None
         for attempt in range(1, max(1, attempts) + 1):
             try:

@@ -25,7 +25,7 @@ class DetectionParams:
     """images are resized by this factor before feature detection"""
     sift_contrast: float = 0.01
     """SIFT contrast threshold (low: many keypoints on weak texture)"""
-    max_features: int = 8000
+    max_features: int = 4000
     ratio: float = 0.8
     """Lowe ratio test"""
     # two-view geometry (perception.geometry)
@@ -36,7 +36,7 @@ class DetectionParams:
     min_inliers: int = 60
     gnss_sigma_m: float = 1.0
     """weak prior on camera centres in the scaled point-to-plane alignment"""
-    icp_iterations: int = 25
+    icp_iterations: int = 15
     icp_fit_m: float = 1.0
     icp_min_fit_fraction: float = 0.6
     """alignment accepted when this fraction of all points lies within icp_fit_m of T1
@@ -50,15 +50,18 @@ class DetectionParams:
     """grey-level std (0-255) below which a window is textureless (no photo-consistency vote)"""
     # appearance cue (perception.detect)
     cell_px: int = 32
-    appearance: bool = True
-    """compute the appearance cue (T1 render vs capture); fusion lets it extend, never
-    start, a geometric change region"""
+    appearance: str = "near"
+    """appearance cue (T1 render vs capture): 'full' on the whole image, 'near' only
+    around geometric change regions (fusion lets it extend, never start, a region; the
+    cheap default), 'off'"""
     # extraction (perception.extract)
     recent_views: int = 8
     cluster_eps_m: float = 3.0
     min_cluster_points: int = 30
     min_change_volume_m3: float = 150.0
     merge_distance_m: float = 4.0
+    complete_buildings: bool = True
+    """a change cluster touching a T1 building takes in the whole building"""
     voxel_m: float = 1.0
     min_view_support: int = 2
     """a change voxel must be seen changed in this many views (consistency across views)"""

@@ -5,8 +5,9 @@ drone).
 Revisit replaces DUSt3R with the known geometry:
 
 1. Candidate points per view ``k`` of the recent sequence (at most ``recent_views``):
-   T1 surface points seen inside the diff mask ``D_k`` (back-projected T1 depth at the
-   refined pose: the volume of a removed building, the footprint of an added one) and the
+   raised T1 surface points seen inside the diff mask ``D_k`` (back-projected T1 depth at
+   the refined pose: the volume of a removed or lowered building; T1 ground inside a mask
+   lies under or behind an added structure and is left out) and the
    triangulated T2 points the ray-range comparison classified as changed (roofs of added
    or raised structure, the ground uncovered by a removed one).
 2. Consistency across views (space carving over voxels of ``voxel_m``): a voxel is kept
@@ -15,7 +16,9 @@ Revisit replaces DUSt3R with the known geometry:
 3. DBSCAN (open3d, ``cluster_eps_m``), then each cluster is filled down to the ground
    (a T1 terrain height model): a raised building's volume is the whole building, a
    removed one reaches down to the uncovered ground.
-4. Clusters closer than ``merge_distance_m`` are merged; clusters with fewer than
+4. Clusters closer than ``merge_distance_m`` are merged; a cluster touching a T1
+   building is completed with that building (``BuildingObjects``: the change volume of a
+   raised, extended or removed building is the whole building); clusters with fewer than
    ``min_cluster_points`` points or a hull volume under ``min_change_volume_m3`` dropped.
 
 ``ChangeCluster.kind``: 'added' when triangulated T2 structure above T1 dominates,
@@ -83,6 +86,49 @@ class GroundModel:
         _, idx = self.tree.query(np.asarray(xy)[:, :2], k=k)
         idx = idx.reshape(len(xy), -1)
         return np.median(self.z[idx], axis=1)
+
+
+class BuildingObjects:
+    """T1 buildings as separate objects: building-labelled faces grouped by proximity
+    (DBSCAN over face corners and centroids, ``eps`` metres). A change cluster touching
+    one (``contact_m``) is completed with it: a raised or extended building's change
+    volume is the whole building, a removed one's the whole old building."""
+
+    def __init__(self, mesh, eps: float = 2.0, max_points: int = 400_000):
+        from scipy.spatial import cKDTree
+
+        from planning.config import LABEL_ID
+
+        sel = np.flatnonzero(mesh.face_labels == LABEL_ID["building"])
+        self.points = np.zeros((0, 3))
+        self.group = np.zeros(0, np.int64)
+        self.tree = None
+        if not len(sel):
+            return
+        tri = mesh.vertices[mesh.faces[sel]]
+        pts = np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1)])
+        key = np.floor(pts / 0.5).astype(np.int64)
+        _, first = np.unique(key, axis=0, return_index=True)
+        pts = pts[np.sort(first)]
+        if len(pts) > max_points:
+            pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+        lab = _dbscan(pts, eps, 1)
+        self.points, self.group = pts[lab >= 0], lab[lab >= 0]
+        self.tree = cKDTree(self.points)
+
+    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.03) -> list[int]:
+        """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch."""
+        if self.tree is None or not len(cluster):
+            return []
+        d, idx = self.tree.query(cluster, k=1, distance_upper_bound=contact_m)
+        hit = np.isfinite(d)
+        if not hit.any():
+            return []
+        g, n = np.unique(self.group[idx[hit]], return_counts=True)
+        return [int(a) for a, c in zip(g, n) if c >= max(5, min_fraction * len(cluster))]
+
+    def points_of(self, group: int) -> np.ndarray:
+        return self.points[self.group == group]
 
 
 def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -178,7 +224,8 @@ def _merge_groups(groups: list[np.ndarray], distance: float) -> list[list[int]]:
     return list(out.values())
 
 
-def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride: int = 2) -> list[ChangeCluster]:
+def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride: int = 2,
+                    buildings: BuildingObjects | None = None) -> list[ChangeCluster]:
     """Candidate change targets from ``views`` (the recent sequence, newest last); see the
     module docstring. ``params`` is a ``perception.config.DetectionParams``."""
     pts, src = [], []  # src: 0 = T1 surface in mask, 1 = T2 added, 2 = T2 removed (uncovered ground)
@@ -188,8 +235,12 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             m[::stride, ::stride] = rec.mask[::stride, ::stride]
             m &= np.isfinite(rec.depth)
             if m.any():
-                X = backproject(np.where(m, rec.depth, np.inf), rec.K, rec.pose)[m]
-                pts.append(X.astype(np.float64))
+                X = backproject(np.where(m, rec.depth, np.inf), rec.K, rec.pose)[m].astype(np.float64)
+                # only raised T1 structure is evidence of its own (a removed volume); T1
+                # ground in a mask is either under or behind an added structure, whose
+                # extent the T2 points and the fill-down give without it
+                X = X[X[:, 2] - ground.height(X) > params.range_threshold_m]
+                pts.append(X)
                 src.append(np.zeros(len(X), np.int8))
         if len(rec.t2_changed):
             pts.append(rec.t2_changed)
@@ -222,11 +273,20 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         gz = ground.height(Q)
         above = Q[:, 2] - gz
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
+        t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
         t2_added = int((Qs == 1).sum())
-        # fill down to the ground: the change volume reaches the terrain
-        raised = above > 1.0
-        down = Q[raised].copy()
-        down[:, 2] = gz[raised]
+        if buildings is not None and params.complete_buildings:
+            extra = [buildings.points_of(g) for g in buildings.touching(Q)]
+            if extra:
+                Q = np.concatenate([Q] + extra)
+                Qs = np.concatenate([Qs] + [np.full(len(e), 3, np.int8) for e in extra])
+                gz = ground.height(Q)
+                above = Q[:, 2] - gz
+        # fill down to the ground: the change volume reaches the terrain (and up to it
+        # from below: an excavation's volume is between the old and the new surface)
+        off = np.abs(above) > 1.0
+        down = Q[off].copy()
+        down[:, 2] = gz[off]
         full = np.concatenate([Q, down]) if len(down) else Q
         vol = hull_volume(full)
         if vol < params.min_change_volume_m3:

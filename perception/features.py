@@ -67,11 +67,13 @@ class SiftMatcher:
         pts = (pts + 0.5) / self.scale - 0.5
         return Features(pts, desc.astype(np.float32), rgb.shape[:2])
 
-    def detect_scaled(self, rgb_small: np.ndarray, full_shape: tuple[int, int]) -> Features:
+    def detect_scaled(self, rgb_small: np.ndarray, full_shape: tuple[int, int], mask: np.ndarray | None = None) -> Features:
         """Detect on an image already at the detection scale (e.g. a T1 render made at
-        that scale); keypoints are returned in full-resolution pixels of ``full_shape``."""
+        that scale), optionally inside ``mask`` (same size); keypoints are returned in
+        full-resolution pixels of ``full_shape``."""
         gray = to_gray(rgb_small, 1.0)
-        kps, desc = self.sift.detectAndCompute(gray, None)
+        m = None if mask is None else mask.astype(np.uint8) * 255
+        kps, desc = self.sift.detectAndCompute(gray, m)
         if desc is None or not kps:
             return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), full_shape)
         sx = full_shape[1] / gray.shape[1]

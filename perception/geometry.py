@@ -297,11 +297,14 @@ def _box(img: np.ndarray, k: int) -> np.ndarray:
 
 def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, depth_i: np.ndarray,
                       K: np.ndarray, pose_j: Pose, pose_i: Pose, window: int = 7, min_texture: float = 6.0,
-                      visibility_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                      visibility_m: float = 1.0, normal_j: np.ndarray | None = None,
+                      min_incidence_cos: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
     """Dense T1-depth-guided check of capture ``j`` against capture ``i`` (same size grey
     images, T1 z-depth renders ``depth_j, depth_i`` at the refined poses, intrinsics ``K``
     of that size). Returns ``ncc (H, W) float32`` (NaN where there is no vote: outside
-    image i, occluded in T1 from i, textureless, sky) and ``valid (H, W) bool``."""
+    image i, occluded in T1 from i, textureless, sky, or -- with the T1 ``normal_j (H, W, 3)``
+    render -- a surface seen at a grazing angle from either capture, whose foreshortening
+    defeats a small window) and ``valid (H, W) bool``."""
     X = backproject(depth_j, K, pose_j)
     h, w = gray_j.shape
     xc = (X - pose_i.position.astype(np.float32)) @ pose_i.rotation.astype(np.float32)
@@ -314,6 +317,12 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
     my = np.where(inside, my, -10).astype(np.float32)
     zi = cv2.remap(np.where(np.isfinite(depth_i), depth_i, 1e6).astype(np.float32), mx, my, cv2.INTER_NEAREST)
     visible = inside & (np.abs(zi - z) < visibility_m + 0.01 * np.abs(z))
+    if normal_j is not None:
+        nj = normal_j.astype(np.float32)
+        for c in (pose_j.position, pose_i.position):
+            ray = c.astype(np.float32) - X
+            ray /= np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-6)
+            visible &= np.abs(np.einsum("hwc,hwc->hw", nj, ray)) >= min_incidence_cos
     warped = cv2.remap(gray_i.astype(np.float32), mx, my, cv2.INTER_LINEAR)
     a = gray_j.astype(np.float32)
     b = warped

@@ -27,7 +27,7 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask
-from perception.extract import ChangeCluster, GroundModel, ViewRecord, extract_changes
+from perception.extract import BuildingObjects, ChangeCluster, GroundModel, ViewRecord, extract_changes
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import Pose, photo_consistency, ray_range_compare, two_view
 
@@ -117,6 +117,7 @@ class ChangePerception:
         self.renderer = Renderer(t1, lighting=t1_lighting)
         self.scene = self.renderer.scene
         self.ground = GroundModel(t1)
+        self.buildings = BuildingObjects(t1) if self.params.complete_buildings else None
         self.matcher = make_matcher(self.params)
         self.scale = float(self.params.detect_scale)
         self.cam_s = scaled_camera(camera, self.scale)
@@ -218,8 +219,8 @@ class ChangePerception:
             stats.update({k: best.stats[k] for k in ("matches", "inliers", "points", "fitness", "rmse", "scale")})
         # T1 render at the refined pose (depth, labels; rgb for the appearance cue)
         t0 = time.perf_counter()
-        want_rgb = bool(p.appearance)
-        r1 = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale, with_rgb=want_rgb)
+        mode = p.appearance if p.appearance in ("full", "near", "off") else ("full" if p.appearance else "off")
+        r1 = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale, with_rgb=mode == "full")
         timings["render"] += time.perf_counter() - t0
         dont = dont_care_mask(r1.label)
         shape = gray.shape
@@ -245,7 +246,7 @@ class ChangePerception:
             Rr = pose.rotation @ B.rotation.T
             partner = Pose(pose.position + Rr @ (A.position - B.position), Rr @ A.rotation)
             ncc, _ = photo_consistency(gray, fr.gray, r1.depth, fr.record.depth, self.K_s, pose, partner,
-                                       window=p.ncc_window, min_texture=p.min_texture)
+                                       window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal)
             votes.append(ncc)
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
@@ -254,21 +255,40 @@ class ChangePerception:
         stats.update(gstats)
         stats["changed_points"] = int(len(cpts))
         timings["geometry"] += time.perf_counter() - t0
-        # appearance cue (the paper's I_diff)
+        # appearance cue (the paper's I_diff): whole image ('full') or near geometric regions
         amask = np.zeros(shape, bool)
-        if want_rgb:
+        near = None
+        if mode == "near" and gmask.any():
+            near = cv2.dilate(gmask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (31, 31))) > 0
+        if mode == "full" or near is not None:
             t0 = time.perf_counter()
-            f1 = self.matcher.detect_scaled(r1.rgb, (self.camera.height, self.camera.width)) \
-                if hasattr(self.matcher, "detect_scaled") else self.matcher.detect(cv2.resize(r1.rgb, (self.camera.width, self.camera.height)))
-            mm = self.matcher.match(feats, f1)
-            amask = appearance_mask(feats, f1, mm, shape, self.scale, cell_px=p.cell_px) & ~dont
+            rgb1 = r1.rgb
+            if mode != "full":
+                rgb1 = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale).rgb
+            timings["render"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            f2 = feats
+            if near is not None:
+                kp_s = np.clip(np.round((feats.keypoints + 0.5) * self.scale - 0.5).astype(int), 0, [shape[1] - 1, shape[0] - 1])
+                sel = near[kp_s[:, 1], kp_s[:, 0]]
+                f2 = Features(feats.keypoints[sel], feats.descriptors[sel], feats.image_shape)
+            full_shape = (self.camera.height, self.camera.width)
+            if hasattr(self.matcher, "detect_scaled"):
+                f1 = self.matcher.detect_scaled(rgb1, full_shape, mask=near)
+            else:
+                f1 = self.matcher.detect(cv2.resize(rgb1, full_shape[::-1]),
+                                         mask=None if near is None else cv2.resize(near.astype(np.uint8), full_shape[::-1]) > 0)
+            mm = self.matcher.match(f2, f1)
+            amask = appearance_mask(f2, f1, mm, shape, self.scale, cell_px=p.cell_px) & ~dont
+            if near is not None:
+                amask &= near
             timings["matching"] += time.perf_counter() - t0
-        fused = fuse(gmask, amask, dont) if want_rgb else gmask
+        fused = fuse(gmask, amask, dont)
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign)
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]
-        clusters = extract_changes(recent, self.ground, p)
+        clusters = extract_changes(recent, self.ground, p, buildings=self.buildings)
         timings["extraction"] += time.perf_counter() - t0
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))

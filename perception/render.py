@@ -18,9 +18,9 @@ for the sun direction ``s`` (azimuth clockwise from north, elevation above the h
 ``visible`` is a shadow ray when ``Sun.shadows`` is set. Rays carry a camera-frame
 direction with z = 1, so open3d's ``t_hit`` is the z-depth along the optical axis.
 
-All textures of a mesh are packed into one flat texel array (a texture atlas with a per
-material offset and size): the bilinear lookup of every material is one vectorised gather.
-Pure: arrays in, arrays out.
+Texturing is vectorised per material: hit pixels are grouped by material (one stable
+radix sort), their uv are wrapped into the tile and each group is sampled bilinearly in
+one ``cv2.remap`` call (BORDER_WRAP at the tile edge). Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -134,7 +134,10 @@ class Renderer:
         self._ray_cache: dict[tuple, np.ndarray] = {}
         faces = mesh.faces
         uv = np.nan_to_num(mesh.uv.astype(np.float32), nan=0.0)
-        self.face_uv6 = np.ascontiguousarray(uv[faces].reshape(-1, 6))  # (F, 6) corner uvs
+        fuv = uv[faces]  # (F, 3, 2) corner uvs -> contiguous rows uv0, uv1 - uv0, uv2 - uv0
+        self.face_uv_rows = tuple(np.ascontiguousarray(r, dtype=np.float32) for r in (
+            fuv[:, 0, 0], fuv[:, 1, 0] - fuv[:, 0, 0], fuv[:, 2, 0] - fuv[:, 0, 0],
+            fuv[:, 0, 1], fuv[:, 1, 1] - fuv[:, 0, 1], fuv[:, 2, 1] - fuv[:, 0, 1]))
         vc = mesh.vertex_colors.astype(np.float32)[:, :3]
         self.has_vcol = bool(np.any(vc != 1.0))
         self.face_vcol9 = np.ascontiguousarray(vc[faces].reshape(-1, 9)) if self.has_vcol else None  # (F, 9)
@@ -144,86 +147,84 @@ class Renderer:
 
     # ---------------------------------------------------------------- texture atlas
     def _pack_textures(self, mesh: Mesh) -> None:
-        """Pack every material's texture into one flat ``(T, 3) uint8`` texel array with
-        per-material offset, width, height; an untextured material is one white texel."""
-        chunks, offsets, widths, heights, base = [], [], [], [], []
-        off = 0
+        """Per material: the ``(H, W, 3) uint8`` texture (None = untextured) and the base
+        colour factor scaled to turn 0..255 texels into [0, 1] albedo."""
+        self.textures: list[np.ndarray | None] = []
+        base = []
         for mat in mesh.materials or []:
             tex = mat.texture
-            if tex is None:
-                tex = np.full((1, 1, 3), 255, np.uint8)
-            tex = np.ascontiguousarray(tex[..., :3], dtype=np.uint8)
-            h, w = tex.shape[:2]
-            chunks.append(tex.reshape(-1, 3))
-            offsets.append(off)
-            widths.append(w)
-            heights.append(h)
-            base.append(np.asarray(mat.base_color, np.float32)[:3])
-            off += w * h
-        if not chunks:
-            chunks, offsets, widths, heights, base = [np.full((1, 3), 255, np.uint8)], [0], [1], [1], [np.ones(3, np.float32)]
-        rgb = np.concatenate(chunks)
-        if len(rgb) >= 2**31:
-            raise ValueError("textures too large for the renderer's atlas (>= 2^31 texels)")
-        rgbx = np.zeros((len(rgb), 4), np.uint8)
-        rgbx[:, :3] = rgb
-        self.texels32 = rgbx.view(np.uint32).reshape(-1)  # (T,) packed RGBX texels
-        self.tex_offset = np.asarray(offsets, np.int32)
-        self.tex_w = np.asarray(widths, np.int32)
-        self.tex_h = np.asarray(heights, np.int32)
-        self.tex_wf = self.tex_w.astype(np.float32)
-        self.tex_hf = self.tex_h.astype(np.float32)
-        self.base_color = np.stack(base).astype(np.float32) / 255.0  # folds texel scale
-        if self.face_material.size and self.face_material.max() >= len(self.tex_w):
+            if tex is not None:
+                tex = np.ascontiguousarray(tex[..., :3], dtype=np.uint8)
+                if max(tex.shape[:2]) >= 32767:
+                    raise ValueError(f"material {mat.name!r}: texture larger than 32766 px is not supported")
+            self.textures.append(tex)
+            scale = 1.0 / 255.0 if tex is not None else 1.0
+            base.append(np.asarray(mat.base_color, np.float32)[:3] * scale)
+        if not self.textures:
+            self.textures, base = [None], [np.ones(3, np.float32)]
+        self.base_color = np.stack(base).astype(np.float32)
+        if self.face_material.size and (self.face_material.max() >= len(self.textures) or self.face_material.min() < 0):
             raise ValueError("face_material refers to a material the mesh does not have")
+        self.face_material_i16 = self.face_material.astype(np.int16)
 
     def sample_albedo(self, faces: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Albedo ``(N, 3) float32`` in [0, 1] at points given by ``faces (N,)`` and open3d
         barycentrics ``bary (N, 2)`` (p = (1-a-b) v0 + a v1 + b v2): base colour x bilinear
-        REPEAT-wrapped texture x interpolated vertex colour."""
+        REPEAT-wrapped texture x interpolated vertex colour.
+
+        Pixels are grouped by material (one stable radix sort); each group's texture is
+        sampled by ``cv2.remap`` (bilinear, BORDER_WRAP) on coordinates wrapped into the tile."""
+        import cv2
+
         a, b = bary[:, 0], bary[:, 1]
-        w0 = 1.0 - a - b
-        fuv = np.take(self.face_uv6, faces, axis=0)  # (N, 6): u0 v0 u1 v1 u2 v2
-        u = w0 * fuv[:, 0] + a * fuv[:, 2] + b * fuv[:, 4]
-        v = w0 * fuv[:, 1] + a * fuv[:, 3] + b * fuv[:, 5]
-        mat = np.take(self.face_material, faces)
-        if len(self.tex_w) == 1:  # one material: scalars instead of per-pixel gathers
-            tw, th = self.tex_wf[0], self.tex_hf[0]
-            off = np.int32(self.tex_offset[0])
-            twi = np.int32(self.tex_w[0])
+        u0, du1, du2, v0, dv1, dv2 = self.face_uv_rows  # uv = uv0 + a (uv1 - uv0) + b (uv2 - uv0)
+        u = np.take(u0, faces)
+        u += a * np.take(du1, faces)
+        u += b * np.take(du2, faces)
+        v = np.take(v0, faces)
+        v += a * np.take(dv1, faces)
+        v += b * np.take(dv2, faces)
+        n = len(faces)
+        col = np.empty((n, 3), np.float32)
+        if len(self.textures) == 1:
+            groups = [(0, None)]
         else:
-            tw, th = np.take(self.tex_wf, mat), np.take(self.tex_hf, mat)
-            off = np.take(self.tex_offset, mat)
-            twi = np.take(self.tex_w, mat)
-        # trimesh keeps OpenGL uv (v up); image row 0 is the top: row = (1 - v) * H.
-        # REPEAT wrap in texel units: x in [0, W) before flooring.
-        x = u * tw - 0.5
-        x -= np.floor(x / tw) * tw
-        y = (1.0 - v) * th - 0.5
-        y -= np.floor(y / th) * th
-        x0 = x.astype(np.int32)
-        y0 = y.astype(np.int32)
-        fx = x - x0
-        fy = y - y0
-        x0 = np.minimum(x0, twi - 1)  # float round-off at the upper edge
-        y0 = np.minimum(y0, np.take(self.tex_h, mat) - 1 if np.ndim(th) else np.int32(self.tex_h[0] - 1))
-        x1 = x0 + 1
-        x1[x1 >= twi] = 0
-        y1 = y0 + 1
-        y1[y1 >= (np.take(self.tex_h, mat) if np.ndim(th) else self.tex_h[0])] = 0
-        r0 = off + y0 * twi
-        r1 = off + y1 * twi
-        t = self.texels32
-        col = np.zeros((len(faces), 3), np.float32)
-        for idx, wgt in ((r0 + x0, (1.0 - fx) * (1.0 - fy)), (r0 + x1, fx * (1.0 - fy)),
-                         (r1 + x0, (1.0 - fx) * fy), (r1 + x1, fx * fy)):
-            px = np.take(t, idx).view(np.uint8).reshape(-1, 4)[:, :3]
-            col += wgt[:, None] * px
-        if len(self.tex_w) == 1:
-            col *= self.base_color[0]
-        else:
-            col *= np.take(self.base_color, mat, axis=0)
+            mat = np.take(self.face_material_i16, faces)
+            order = np.argsort(mat, kind="stable")
+            ends = np.cumsum(np.bincount(mat, minlength=len(self.textures)))
+            starts = ends - np.bincount(mat, minlength=len(self.textures))
+            groups = [(m, order[s:e]) for m, (s, e) in enumerate(zip(starts, ends)) if e > s]
+        for m, sel in groups:
+            tex = self.textures[m]
+            base = self.base_color[m]
+            if tex is None:
+                if sel is None:
+                    col[:] = base
+                else:
+                    col[sel] = base
+                continue
+            um = u if sel is None else np.take(u, sel)
+            vm = v if sel is None else np.take(v, sel)
+            th, tw = tex.shape[:2]
+            # trimesh keeps OpenGL uv (v up); image row 0 is the top: row = (1 - v) * H.
+            x = um * np.float32(tw) - np.float32(0.5)
+            x -= np.floor(x * np.float32(1.0 / tw)) * np.float32(tw)  # REPEAT: into [0, W)
+            y = (np.float32(1.0) - vm) * np.float32(th) - np.float32(0.5)
+            y -= np.floor(y * np.float32(1.0 / th)) * np.float32(th)
+            k = len(x)
+            cols = 1024
+            pad = (-k) % cols
+            if pad:
+                x = np.concatenate([x, np.zeros(pad, np.float32)])
+                y = np.concatenate([y, np.zeros(pad, np.float32)])
+            res = cv2.remap(tex, x.reshape(-1, cols), y.reshape(-1, cols), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_WRAP).reshape(-1, 3)[:k]
+            if sel is None:
+                np.multiply(res, base, out=col)
+            else:
+                col[sel] = res * base
         if self.face_vcol9 is not None:
+            w0 = 1.0 - a - b
             fvc = np.take(self.face_vcol9, faces, axis=0)
             col *= w0[:, None] * fvc[:, 0:3] + a[:, None] * fvc[:, 3:6] + b[:, None] * fvc[:, 6:9]
         return col

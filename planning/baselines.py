@@ -162,22 +162,28 @@ class ReconstructionComparison:
 
 
 def reconstruction_lengths(hulls: list[np.ndarray], scene_bounds_xy: np.ndarray, camera: CameraConfig, rig: RigConfig,
-                           height: float, ground_z: float, home: np.ndarray, **kw) -> ReconstructionComparison:
+                           ground_z: float, home: np.ndarray, scene_top_z: float, height_agl: float = 60.0,
+                           clearance_m: float = 20.0, **kw) -> ReconstructionComparison:
     """Reconstruction flight over each hull (``coverage_flight`` of its padded footprint)
-    versus one over the whole scene."""
+    versus one over the whole scene. A reconstruction flies low for resolution: at
+    ``height_agl`` above the ground, raised where needed to clear the highest point of the
+    area it covers by ``clearance_m`` (the hull's top, or the scene's ``scene_top_z``)."""
     from planning.tour import closed_tour
 
     home = np.asarray(home, dtype=np.float64).reshape(3)
-    scene = coverage_flight(scene_bounds_xy, camera, rig, height, ground_z, **kw)
+    h_scene = max(ground_z + height_agl, scene_top_z + clearance_m)
+    scene = coverage_flight(scene_bounds_xy, camera, rig, h_scene, ground_z, **kw)
     per = []
     plans = []
     for i, v in enumerate(hulls):
-        plan = coverage_flight(hull_footprint_box(v, rig.tilt_deg), camera, rig, height, ground_z, name=f"hull{i}", **kw)
+        v = np.asarray(v, dtype=np.float64)
+        h = max(ground_z + height_agl, float(v[:, 2].max()) + clearance_m)
+        plan = coverage_flight(hull_footprint_box(v, rig.tilt_deg), camera, rig, h, ground_z, name=f"hull{i}", **kw)
         plans.append(plan)
-        per.append({"hull": i, "views": plan.n_views, "length_m": round(plan.length(), 1)})
+        per.append({"hull": i, "views": plan.n_views, "length_m": round(plan.length(), 1), "height_m": round(h, 1)})
     inner = sum(p.length() for p in plans)
     link = 0.0
     if plans:
-        centres = np.array([p.positions.mean(axis=0) for p in plans])
-        link = closed_tour(centres, np.array([home[0], home[1], height]), 1.0).length
+        starts = np.array([p.positions[0] for p in plans])
+        link = closed_tour(starts, home, 1.0).length
     return ReconstructionComparison(inner + link, sum(p.n_views for p in plans), scene.length(home), scene.n_views, per)

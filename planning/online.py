@@ -63,7 +63,7 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from planning.candidate_views import candidate_positions, view_region
+from planning.candidate_views import view_region
 from planning.config import CameraConfig, PlanningConfig, RigConfig
 from planning.sample import Samples, sample_hull
 from planning.view import ORIENTATIONS, ViewSet, orientation_rotations, rotation_from_heading_tilt
@@ -141,11 +141,14 @@ class OnlineOptions:
     final_tsp: bool = True
     max_target_views: int = 25
     target_spacing_m: float | None = None  #: hull sample spacing (default: planning.sample_spacing_m)
-    max_target_samples: int = 400  #: coarser hull spacing for big hulls
+    max_target_samples: int = 200  #: coarser hull spacing for big hulls
+    hull_tolerance_m: float = 2.0  #: a new hull version within this of the old keeps S_rt, V_rt
+    poisson_tries: int = 8  #: dart-throwing rounds of the real-time Poisson-disk sampler
     target_offset_m: float = 1.0  #: hull samples are lifted this far outward for the occlusion test
-    prior_gain_stride: int = 4  #: decimation of S_prior for real-time views' prior term
-    prior_gain_pool: int = 3  #: prior term evaluated for this many x K candidates
+    prior_gain_stride: int = 6  #: decimation of S_prior for real-time views' prior term
+    prior_gain_pool: int = 2  #: prior term evaluated for this many x K candidates
     bridge_spacing_m: float | None = 40.0
+    min_unseen_samples: int = 1  #: Algorithm 1: a prior stop is flown if it sees >= this many unseen samples
     pad_limit_m: float | None = None
 
 
@@ -313,53 +316,90 @@ class OnlinePlanner:
             return
         self._build_target(target, cur if (cur is not None and cur.id == target.id) else None)
 
-    def _build_target(self, target: TargetArrays, previous: _Target | None) -> None:
-        cfg, opt = self.cfg, self.opt
-        hull = target.hull_vertices
-        spacing = opt.target_spacing_m or cfg.sample_spacing_m
-        samples = sample_hull(hull, spacing, seed=cfg.seed)
-        if len(samples) > opt.max_target_samples:  # keep the per-version cost bounded
-            spacing *= math.sqrt(len(samples) / opt.max_target_samples)
-            samples = sample_hull(hull, spacing, seed=cfg.seed)
-        # real-time pool: keep the previous version's positions inside the new region
-        pos, _ = candidate_positions(hull, cfg.safe_height_m, cfg.realtime_radius_m, self.rig.tilt_deg,
-                                     seed=cfg.seed + len(self.explored) + 1, pad_limit=opt.pad_limit_m)
-        import shapely
+    def _target_samples(self, hull: np.ndarray) -> Samples:
+        """S_rt: hull samples (q = 1) at the sample spacing, coarsened for big hulls."""
+        spacing = self.opt.target_spacing_m or self.cfg.sample_spacing_m
+        samples = sample_hull(hull, spacing, seed=self.cfg.seed)
+        if len(samples) > self.opt.max_target_samples:  # keep the per-version cost bounded
+            spacing *= math.sqrt(len(samples) / self.opt.max_target_samples)
+            samples = sample_hull(hull, spacing, seed=self.cfg.seed)
+        return samples
 
-        pool: list[int] = []
-        if previous is not None:
-            region = view_region(hull[:, :2], self._lpad(hull))
-            old = [s for s in previous.pool if shapely.contains_xy(region, *self.stop_pos[s][:2])]
-            pool.extend(old)
-            if old:
-                tree = cKDTree(np.array([self.stop_pos[s][:2] for s in old]))
-                d, _ = tree.query(pos[:, :2])
-                pos = pos[d >= 0.9 * cfg.realtime_radius_m]
-        else:
-            region = view_region(hull[:, :2], self._lpad(hull))
-        rots = orientation_rotations(self.rig.tilt_deg)
-        for p in pos:
-            if self.rig.kind == "five":
-                pool.append(self._add_stop(p, rots, np.arange(5), SRC_REALTIME, target.id))
-            else:
-                for k in range(5):
-                    pool.append(self._add_stop(p, rots[k:k + 1], np.array([k]), SRC_REALTIME, target.id))
-        # target samples x every stop within reach (prior, pool, visited ones included)
+    def _target_cols(self, hull: np.ndarray, samples: Samples) -> sparse.csr_matrix:
+        """``(stops, S_rt)`` view counts of every stop within reach of the hull (ray cast;
+        samples lifted ``target_offset_m`` outward: a hull only approximates the surface)."""
         centre = hull[:, :2].mean(axis=0)
         radius = float(np.linalg.norm(hull[:, :2] - centre, axis=1).max()) + self.params.max_range
         pos_all = np.array(self.stop_pos)
         near_stops = np.flatnonzero(np.linalg.norm(pos_all[:, :2] - centre, axis=1) <= radius)
         vs, owner = self._stops_viewset(near_stops)
-        lifted = samples.points + opt.target_offset_m * samples.normals
+        lifted = samples.points + self.opt.target_offset_m * samples.normals
         si, vi = visibility_pairs(lifted, samples.normals, vs, self.camera, self.params, self.scene)
         cols = sparse.csr_matrix((np.ones(len(si), np.int64), (owner[vi], si)), shape=(self.n_stops, len(samples)))
         cols.sum_duplicates()
-        n = np.zeros(len(samples), np.int64)
-        if self.visited:
-            n = np.asarray(cols[self.visited].sum(axis=0)).ravel().astype(np.int64)
+        return cols
+
+    def _similar(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Two hulls whose vertices all lie within ``hull_tolerance_m`` of the other's
+        boundary (supporting-plane distance)."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        tol = self.opt.hull_tolerance_m
+        if tol <= 0:
+            return False
+        try:
+            ea, eb = ConvexHull(a).equations, ConvexHull(b).equations
+        except (QhullError, ValueError):
+            return False
+        da = np.max(b @ ea[:, :3].T + ea[:, 3], axis=1)  # b's vertices against a's planes
+        db = np.max(a @ eb[:, :3].T + eb[:, 3], axis=1)
+        return bool(np.all(np.abs(da) <= tol) and np.all(np.abs(db) <= tol))
+
+    def _build_target(self, target: TargetArrays, previous: _Target | None) -> None:
+        import shapely
+
+        from planning.candidate_views import poisson_disk
+
+        cfg = self.cfg
+        hull = target.hull_vertices
+        if previous is not None and self._similar(previous.hull, hull):
+            return  # the hull barely moved: keep S_rt, V_rt and their visibility
+        samples = self._target_samples(hull)
+        # real-time pool V_rt: Poisson-disk positions over the padded hull; positions made
+        # for an earlier version of this target are kept where the new region covers them
+        region = view_region(hull[:, :2], self._lpad(hull))
+        pool: list[int] = []
+        covered = None
+        if previous is not None:
+            pool = [s for s in previous.pool if shapely.contains_xy(region, *self.stop_pos[s][:2])]
+            covered = previous.region
+        fresh = region if covered is None else region.difference(covered)
+        if not fresh.is_empty and fresh.area > 1.0:
+            x0, y0, x1, y1 = fresh.bounds
+            xy = poisson_disk(np.array([x0, y0]), np.array([x1, y1]), cfg.realtime_radius_m,
+                              seed=cfg.seed + len(self.explored) + self.n_stops, tries=self.opt.poisson_tries)
+            xy = xy[shapely.contains_xy(fresh, xy[:, 0], xy[:, 1])]
+            if pool and len(xy):
+                d, _ = cKDTree(np.array([self.stop_pos[s][:2] for s in pool])).query(xy)
+                xy = xy[d >= 0.9 * cfg.realtime_radius_m]
+            if not pool and len(xy) == 0:
+                c = region.centroid
+                xy = np.array([[c.x, c.y]])
+            rots = orientation_rotations(self.rig.tilt_deg)
+            for x, y in xy:
+                p = np.array([x, y, cfg.safe_height_m])
+                if self.rig.kind == "five":
+                    pool.append(self._add_stop(p, rots, np.arange(5), SRC_REALTIME, target.id))
+                else:
+                    for k in range(5):
+                        pool.append(self._add_stop(p, rots[k:k + 1], np.array([k]), SRC_REALTIME, target.id))
+        covered = region if covered is None else covered.union(region)
+        cols = self._target_cols(hull, samples)
+        n = np.asarray(cols[self.visited].sum(axis=0)).ravel().astype(np.int64) if self.visited \
+            else np.zeros(len(samples), np.int64)
         coverable = np.asarray(cols.sum(axis=0)).ravel() > 0
         views_spent = previous.views_spent if previous is not None else 0
-        self.target = _Target(target.id, hull.copy(), samples, cols, coverable, n, region, pool, views_spent)
+        self.target = _Target(target.id, hull.copy(), samples, cols, coverable, n, covered, pool, views_spent)
 
     def _lpad(self, hull: np.ndarray) -> float:
         from planning.candidate_views import padding_margin
@@ -403,7 +443,7 @@ class OnlinePlanner:
         """Does stop ``s`` see a sample no visited view has seen (Algorithm 1's test)?"""
         self._prior_rows([s])
         idx, _ = self.stop_rows[s]
-        return bool(np.any(self.n_prior[idx] == 0))
+        return int(np.count_nonzero(self.n_prior[idx] == 0)) >= max(1, self.opt.min_unseen_samples)
 
     def _retour(self) -> None:
         """Sec. 6 last paragraph: open-path TSP over the prior stops that still see unseen
@@ -466,7 +506,7 @@ class OnlinePlanner:
                     if s < self.n_prior_stops and s in self.pending:
                         self.pending.remove(s)
                     self.mode_counts["explore"] += 1
-                    return self._bridged(s, "explore", float(gains[j]))
+                    return self._planned(s, "explore", float(gains[j]))  # explore legs are short: no bridges
             self._finish_target("all_seen" if self._target_complete() else
                                 ("view_cap" if self.target.views_spent >= self.opt.max_target_views else "no_candidates"))
         if self.opt.final_tsp and self._explored_since_tour and self.target is None:
@@ -569,8 +609,9 @@ class OnlinePlanner:
     def to_dict(self) -> dict:
         """Serialisable planner state (JSON-safe)."""
         def stop_rec(s: int) -> dict:
-            return {"stop": s, "position": self.stop_pos[s].tolist(), "rotations": self.stop_rot[s].tolist(),
-                    "orientation": self.stop_ori[s].tolist(), "source": self.stop_src[s], "target": int(self.stop_target[s])}
+            # rotations are the rig's standard orientations (rebuilt from the indices)
+            return {"stop": s, "position": self.stop_pos[s].tolist(), "orientation": self.stop_ori[s].tolist(),
+                    "source": self.stop_src[s], "target": int(self.stop_target[s])}
 
         t = self.target
         return {
@@ -599,8 +640,10 @@ class OnlinePlanner:
         if int(state.get("n_prior_stops", -1)) != p.n_prior_stops:
             raise ValueError("planner state belongs to a different prior path "
                              f"({state.get('n_prior_stops')} prior stops, this one has {p.n_prior_stops})")
+        rots = orientation_rotations(rig.tilt_deg)
         for rec in state["stops"]:
-            s = p._add_stop(rec["position"], rec["rotations"], rec["orientation"], rec["source"], rec["target"])
+            ori = np.asarray(rec["orientation"], dtype=np.int64)
+            s = p._add_stop(rec["position"], rots[ori], ori, rec["source"], rec["target"])
             if s != rec["stop"]:
                 raise ValueError("planner state has non-contiguous stop ids")
         p.position = np.asarray(state["position"], dtype=np.float64)
@@ -626,21 +669,9 @@ class OnlinePlanner:
 
     def _restore_target(self, tid: int, hull: np.ndarray, pool: list[int], views_spent: int) -> None:
         """Rebuild the current target's structures over its saved pool (no new positions)."""
-        cfg, opt = self.cfg, self.opt
-        spacing = opt.target_spacing_m or cfg.sample_spacing_m
-        samples = sample_hull(hull, spacing, seed=cfg.seed)
-        if len(samples) > opt.max_target_samples:
-            spacing *= math.sqrt(len(samples) / opt.max_target_samples)
-            samples = sample_hull(hull, spacing, seed=cfg.seed)
-        centre = hull[:, :2].mean(axis=0)
-        radius = float(np.linalg.norm(hull[:, :2] - centre, axis=1).max()) + self.params.max_range
-        pos_all = np.array(self.stop_pos)
-        near_stops = np.flatnonzero(np.linalg.norm(pos_all[:, :2] - centre, axis=1) <= radius)
-        vs, owner = self._stops_viewset(near_stops)
-        si, vi = visibility_pairs(samples.points + opt.target_offset_m * samples.normals, samples.normals, vs,
-                                  self.camera, self.params, self.scene)
-        cols = sparse.csr_matrix((np.ones(len(si), np.int64), (owner[vi], si)), shape=(self.n_stops, len(samples)))
-        cols.sum_duplicates()
-        n = np.asarray(cols[self.visited].sum(axis=0)).ravel().astype(np.int64) if self.visited else np.zeros(len(samples), np.int64)
+        samples = self._target_samples(hull)
+        cols = self._target_cols(hull, samples)
+        n = np.asarray(cols[self.visited].sum(axis=0)).ravel().astype(np.int64) if self.visited \
+            else np.zeros(len(samples), np.int64)
         region = view_region(hull[:, :2], self._lpad(hull))
         self.target = _Target(tid, hull, samples, cols, np.asarray(cols.sum(axis=0)).ravel() > 0, n, region, pool, views_spent)

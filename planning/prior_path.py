@@ -41,14 +41,14 @@ import numpy as np
 from scipy import sparse
 
 from planning.candidate_views import candidate_positions, views_at
-from planning.changeability import coverage
 from planning.config import CameraConfig, PlanningConfig, RigConfig
 from planning.priors import face_priors
 from planning.sample import Samples, sample_mesh, sample_triangles
 from planning.scene import Mesh
 from planning.tour import closed_tour
 from planning.view import ViewSet
-from planning.visibility import VisibilityParams, pairs_to_matrix, visibility_pairs
+from planning.visibility import (VisibilityParams, expand_slots, pairs_to_matrix, position_visibility, slot_counts,
+                                 visibility_pairs)
 
 
 @dataclass
@@ -70,7 +70,10 @@ class PriorPath:
     each view (0..S-1, increasing); ``stop_positions (S, 3)`` in flying order; ``home (3,)``;
     ``length`` metres home -> stops -> home; ``samples`` S_prior; ``vis`` the ``(N, M)`` bool
     CSR visibility of the chosen views (columns in ``views`` order); ``candidates`` the
-    number of candidate views; ``timings`` seconds per stage; ``stats`` coverage figures."""
+    number of candidate views; ``timings`` seconds per stage; ``stats`` coverage figures;
+    ``l_pad`` the padding margin used; ``candidate_index (M,)`` each chosen view's index in the
+    candidate set; ``units`` the ``(N, U)`` observation-count matrix the removal ran on (U =
+    candidate stations for 'five', candidate views for 'gimbal')."""
 
     views: ViewSet
     stop: np.ndarray
@@ -84,22 +87,26 @@ class PriorPath:
     timings: dict[str, float] = field(default_factory=dict)
     stats: dict[str, float] = field(default_factory=dict)
     l_pad: float = 0.0
+    candidate_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    units: sparse.spmatrix | None = None
 
 
 def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) -> RemovalResult:
-    """Supplementary B greedy removal on a ``(N samples, U units)`` matrix of observation
-    counts (bool or int; a view or a station per column) with priors ``q (N,)``."""
-    a = sparse.csc_matrix(units, dtype=np.float64)
-    a.sum_duplicates()
+    """Supplementary B greedy removal on a ``(N samples, U units)`` sparse matrix of observation
+    counts (bool or int; a view or a station per column; no duplicate entries) with priors
+    ``q (N,)``."""
+    a = units.tocsc() if sparse.issparse(units) else sparse.csc_matrix(units)
     n, u = a.shape
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (n,):
         raise ValueError(f"q must have one value per sample ({n}), got {q.shape}")
-    indptr, indices, data = a.indptr, a.indices, a.data
-    cover = np.asarray(a.sum(axis=1)).ravel()
+    indptr, indices = a.indptr, a.indices
+    data = a.data.astype(np.float64)
+    col = np.repeat(np.arange(u), np.diff(indptr))
+    cover = np.bincount(indices, weights=data, minlength=n)
     w = omega * q
     f = np.where(cover > 0, w / np.maximum(cover, 1.0), 0.0)
-    g0 = np.asarray(a.T @ f).ravel()
+    g0 = np.bincount(col, weights=data * f[indices], minlength=u)
     heap = list(zip(g0.tolist(), range(u)))
     heapq.heapify(heap)
     state = np.zeros(u, np.int8)  # 0 active, 1 removed, 2 kept for good
@@ -116,7 +123,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
         idx = indices[lo:hi]
         aj = data[lo:hi]
         cj = cover[idx]
-        g_now = float(np.dot(aj, w[idx] / cj))
+        g_now = float((aj * w[idx] / cj).sum())  # not np.dot: threaded BLAS stalls on busy cores
         if g_now > g_stored + 1e-12 * max(1.0, abs(g_stored)):
             heapq.heappush(heap, (g_now, j))
             continue
@@ -129,35 +136,26 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
     return RemovalResult(state != 1, cover, pops, reverts)
 
 
-def _units_of(views: ViewSet, rig: str) -> tuple[np.ndarray, int]:
-    if rig == "five":
-        _, unit = np.unique(views.station, return_inverse=True)
-        unit = unit.reshape(-1)
-        return unit, int(unit.max()) + 1 if len(unit) else 0
-    if rig == "gimbal":
-        return np.arange(len(views)), len(views)
-    raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")
-
-
-def select_and_tour(samples: Samples, candidates: ViewSet, vis: sparse.csr_matrix, rig: Literal["five", "gimbal"],
-                    home: np.ndarray, omega: float = 3.0, tsp_time_limit_s: float = 2.0) -> PriorPath:
-    """Greedy removal over ``candidates`` with visibility ``vis (N, V)``, then the tour."""
-    if vis.shape != (len(samples), len(candidates)):
-        raise ValueError(f"vis is {vis.shape}, expected ({len(samples)}, {len(candidates)})")
+def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
+                    rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
+                    tsp_time_limit_s: float = 2.0) -> PriorPath:
+    """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
+    the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
+    to units), then the tour. ``vis`` of the result is left empty (``plan_prior_path`` fills it)."""
+    if rig not in ("five", "gimbal"):
+        raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")
+    unit_of_view = np.asarray(unit_of_view, dtype=np.int64).reshape(-1)
+    if units.shape[0] != len(samples) or len(unit_of_view) != len(candidates):
+        raise ValueError(f"units is {units.shape} for {len(samples)} samples; unit_of_view has {len(unit_of_view)} "
+                         f"entries for {len(candidates)} views")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    unit, n_units = _units_of(candidates, rig)
-    if rig == "five":
-        m = sparse.csr_matrix((np.ones(len(candidates)), (np.arange(len(candidates)), unit)), shape=(len(candidates), n_units))
-        a = vis.astype(np.float64) @ m
-    else:
-        a = vis
-    res = greedy_removal(a, samples.prior, omega)
-    chosen = np.flatnonzero(res.keep[unit])
+    res = greedy_removal(units, samples.prior, omega)
+    chosen = np.flatnonzero(res.keep[unit_of_view])
     timings["removal"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    stop_unit, stop_of_view = np.unique(unit[chosen], return_inverse=True)
+    stop_unit, stop_of_view = np.unique(unit_of_view[chosen], return_inverse=True)
     stop_of_view = stop_of_view.reshape(-1)
     first = np.zeros(len(stop_unit), np.int64)
     first[stop_of_view[::-1]] = chosen[::-1]
@@ -170,11 +168,9 @@ def select_and_tour(samples: Samples, candidates: ViewSet, vis: sparse.csr_matri
     chosen = chosen[seq]
     timings["tour"] = time.perf_counter() - t0
 
-    views = candidates.subset(chosen)
-    vis_chosen = sparse.csr_matrix(sparse.csc_matrix(vis)[:, chosen])
-    cand_cover = coverage(vis)
-    cov = coverage(vis_chosen)
+    cand_cover = np.asarray(units.sum(axis=1)).ravel()
     observable = cand_cover > 0
+    cov = res.cover
     stats = {
         "samples": int(len(samples)),
         "observable": int(observable.sum()),
@@ -182,23 +178,24 @@ def select_and_tour(samples: Samples, candidates: ViewSet, vis: sparse.csr_matri
         "coverage_of_observable": float((cov[observable] > 0).mean()) if observable.any() else 1.0,
         "mean_views_per_sample_candidates": float(cand_cover[observable].mean()) if observable.any() else 0.0,
         "mean_views_per_sample_chosen": float(cov[observable].mean()) if observable.any() else 0.0,
-        "units_candidates": int(n_units),
+        "units_candidates": int(units.shape[1]),
         "units_kept": int(res.keep.sum()),
         "queue_pops": int(res.pops),
         "reverts": int(res.reverts),
     }
     return PriorPath(
-        views=views,
-        stop=rank[stop_of_view][seq],
+        views=candidates.subset(chosen),
+        stop=view_stop[seq],
         stop_positions=stop_pos[tour.order],
         home=np.asarray(home, dtype=np.float64).reshape(3),
         length=tour.length,
         samples=samples,
-        vis=vis_chosen,
+        vis=sparse.csr_matrix((len(samples), len(chosen)), dtype=bool),
         rig=rig,
         candidates=len(candidates),
         timings=timings,
         stats=stats,
+        candidate_index=chosen,
     )
 
 
@@ -278,18 +275,36 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
 
     t = stage("visibility")
     scene = mesh.raycasting_scene()
-    si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, VisibilityParams.from_config(planning), scene)
-    vis = pairs_to_matrix(si, vi, len(samples), len(candidates))
+    params = VisibilityParams.from_config(planning)
+    if rig.kind == "five":
+        # one column per position = station (views_at gives each station its own position)
+        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene)
+        units = slot_counts(mask)
+        unit_of_view = np.empty(len(candidates), np.int64)
+        valid = table >= 0
+        unit_of_view[table[valid]] = np.nonzero(valid)[0]
+    else:
+        si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, params, scene)
+        units = pairs_to_matrix(si, vi, len(samples), len(candidates))
+        unit_of_view = np.arange(len(candidates))
     timings["visibility"] = time.perf_counter() - t
 
     if home is None:
         home = default_home(mesh)
     stage("removal")
-    path = select_and_tour(samples, candidates, vis, rig.kind, np.asarray(home, dtype=np.float64), planning.omega,
-                           planning.tsp_time_limit_s)
+    path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
+                           planning.omega, planning.tsp_time_limit_s)
     timings.update(path.timings)
+    t = time.perf_counter()
+    index = path.candidate_index
+    if rig.kind == "five":
+        path.vis = expand_slots(mask, table, index)
+    else:
+        path.vis = sparse.csr_matrix(sparse.csc_matrix(units)[:, index]).astype(bool)
+    timings["chosen_visibility"] = time.perf_counter() - t
     timings["total"] = float(sum(timings.values()))
     path.timings = timings
     path.l_pad = l_pad
-    path.stats["visible_pairs"] = int(len(si))
+    path.stats["visible_pairs"] = int(units.nnz)
+    path.units = units
     return path

@@ -107,18 +107,15 @@ def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: floa
     return box
 
 
-def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
-                     params: VisibilityParams = VisibilityParams(), scene=None,
-                     chunk_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
-    """All visible (sample, view) pairs: two ``(P,) int64`` arrays (sample index, view index).
-
-    ``scene``: an open3d ``RaycastingScene`` of the occluders (``Mesh.raycasting_scene()``);
-    ``None`` skips the occlusion test (conditions 1-3 only)."""
+def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
+                    params: VisibilityParams, scene, chunk_pairs: int):
+    """Generator over chunks: yields ``(gviews, samples (P,), groups (P,), inside (P, K))`` --
+    each visible (sample, position) pair with which of the position's K view slots see it;
+    ``gviews (G, K)`` maps slots to view indices (-1 padded)."""
     pts, nrm = _check_inputs(points, normals, views)
     n, nv = len(pts), len(views)
-    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if n == 0 or nv == 0:
-        return empty
+        return
     zlo, zhi = float(pts[:, 2].min()), float(pts[:, 2].max())
     gpos, gviews = _position_groups(views.positions)
     ng, k_slots = gviews.shape
@@ -168,12 +165,13 @@ def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, ca
     cos_inc = math.cos(math.radians(params.max_incidence_deg))
     r2 = params.max_range ** 2
     slot_rot = np.where(gviews >= 0, rot_id[np.maximum(gviews, 0)], -1)  # (G, K)
-    px, py, pz = (np.ascontiguousarray(pts_s[:, i]) for i in range(3))
-    nx, ny, nz = (np.ascontiguousarray(nrm_s[:, i]) for i in range(3))
-    gx, gy, gz = (np.ascontiguousarray(gpos[:, i]) for i in range(3))
+    # float32 coordinates relative to the grid corner (mm precision over kilometres)
+    o3 = np.array([lo[0], lo[1], zlo])
+    px, py, pz = (np.ascontiguousarray(pts_s[:, i] - o3[i], dtype=np.float32) for i in range(3))
+    nx, ny, nz = (np.ascontiguousarray(nrm_s[:, i], dtype=np.float32) for i in range(3))
+    gx, gy, gz = (np.ascontiguousarray(gpos[:, i] - o3[i], dtype=np.float32) for i in range(3))
+    urot = urot.astype(np.float32)
 
-    out_s: list[np.ndarray] = []
-    out_v: list[np.ndarray] = []
     # chunks of whole groups, about chunk_pairs candidate pairs each
     csum = np.cumsum(per_group)
     cuts = np.searchsorted(csum, np.arange(1, int(csum[-1] // chunk_pairs) + 1) * float(chunk_pairs)) + 1
@@ -219,12 +217,81 @@ def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, ca
             d = -np.stack([rx[anyin], ry[anyin], rz[anyin]], axis=1).astype(np.float32)
             occ = _occluded(scene, pts_s[ps], d, nrm_s[ps])
             ps, pg, inside = ps[~occ], pg[~occ], inside[~occ]
+        yield gviews, order[ps], pg, inside
+
+
+def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
+                     params: VisibilityParams = VisibilityParams(), scene=None,
+                     chunk_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """All visible (sample, view) pairs: two ``(P,) int64`` arrays (sample index, view index).
+
+    ``scene``: an open3d ``RaycastingScene`` of the occluders (``Mesh.raycasting_scene()``);
+    ``None`` skips the occlusion test (conditions 1-3 only)."""
+    out_s: list[np.ndarray] = [np.zeros(0, np.int64)]
+    out_v: list[np.ndarray] = [np.zeros(0, np.int64)]
+    for gviews, ps, pg, inside in _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs):
         pi, ki = np.nonzero(inside)
-        out_s.append(order[ps[pi]])
+        out_s.append(ps[pi])
         out_v.append(gviews[pg[pi], ki])
-    if not out_s:
-        return empty
     return np.concatenate(out_s), np.concatenate(out_v)
+
+
+def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
+                        params: VisibilityParams = VisibilityParams(), scene=None,
+                        chunk_pairs: int = 2_000_000) -> tuple[sparse.csc_matrix, np.ndarray]:
+    """Visibility per view *position* (the station of a five-camera rig).
+
+    Returns ``mask (N, G)`` CSC whose entries are bit masks (``uint8``/``uint16``/...: bit k set
+    when the k-th view at that position sees the sample; at most 64 views per position) and
+    ``table (G, K)``, the view index of each slot (-1 padded; positions in ``np.unique`` order
+    of the view positions). ``slot_counts`` turns it into observation counts, ``expand_slots``
+    into the per-view matrix of any subset of views."""
+    pts, _ = _check_inputs(points, normals, views)
+    table = _position_groups(views.positions)[1] if len(views) else np.zeros((0, 1), np.int64)
+    k = table.shape[1]
+    if k > 64:
+        raise ValueError(f"at most 64 views may share one position, got {k}")
+    dtype = np.uint8 if k <= 8 else np.uint16 if k <= 16 else np.uint32 if k <= 32 else np.uint64
+    weights = (np.ones(1, dtype) << np.arange(k).astype(dtype)).astype(dtype)
+    rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, dtype)]
+    for _, ps, pg, inside in _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs):
+        rows.append(ps)
+        cols.append(pg)
+        vals.append(np.bitwise_or.reduce(np.where(inside, weights[None, :], 0).astype(dtype), axis=1))
+    # blocks arrive in position order: the CSC structure is the pairs themselves
+    cols_a = np.concatenate(cols)
+    rows_a = np.concatenate(rows)
+    vals_a = np.concatenate(vals)
+    if len(cols_a) > 1 and (np.diff(cols_a) < 0).any():  # not expected; keep it correct anyway
+        o = np.argsort(cols_a, kind="stable")
+        cols_a, rows_a, vals_a = cols_a[o], rows_a[o], vals_a[o]
+    indptr = np.zeros(len(table) + 1, np.int64)
+    np.cumsum(np.bincount(cols_a, minlength=len(table)), out=indptr[1:])
+    return sparse.csc_matrix((vals_a, rows_a, indptr), shape=(len(pts), len(table))), table
+
+
+def slot_counts(mask: sparse.spmatrix) -> sparse.csc_matrix:
+    """Observation counts (popcount of each bit mask entry) with the structure of ``mask``."""
+    m = sparse.csc_matrix(mask)
+    bits = np.unpackbits(m.data.astype(np.uint64).view(np.uint8).reshape(-1, 8), axis=1)
+    return sparse.csc_matrix((bits.sum(axis=1).astype(np.int8), m.indices, m.indptr), shape=m.shape)
+
+
+def expand_slots(mask: sparse.spmatrix, table: np.ndarray, views: np.ndarray) -> sparse.csr_matrix:
+    """``(N, len(views))`` bool visibility of the given view indices from a position mask
+    matrix (``position_visibility``); columns in the order of ``views``."""
+    views = np.asarray(views, dtype=np.int64).reshape(-1)
+    valid = table >= 0
+    pos_of = np.full(int(table[valid].max()) + 1 if valid.any() else 0, -1, np.int64)
+    slot_of = np.full_like(pos_of, -1)
+    pos_of[table[valid]] = np.nonzero(valid)[0]
+    slot_of[table[valid]] = np.nonzero(valid)[1]
+    if len(views) and (views.max() >= len(pos_of) or (pos_of[views] < 0).any()):
+        raise ValueError("a view index is not in the position table")
+    m = sparse.csc_matrix(mask)[:, pos_of[views]]
+    col = np.repeat(np.arange(len(views)), np.diff(m.indptr))
+    hit = ((m.data.astype(np.uint64) >> slot_of[views][col].astype(np.uint64)) & np.uint64(1)).astype(bool)
+    return sparse.csr_matrix((np.ones(int(hit.sum()), bool), (m.indices[hit], col[hit])), shape=(mask.shape[0], len(views)))
 
 
 def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:

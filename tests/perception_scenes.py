@@ -10,12 +10,12 @@ from planning.config import LABEL_ID
 from planning.scene import Material, Mesh
 
 
-def _texture(seed: int, n: int = 512) -> np.ndarray:
+def _texture(seed: int, n: int = 256) -> np.ndarray:
     import cv2
 
     rng = np.random.default_rng(seed)
     tex = np.zeros((n, n, 3), np.float32)
-    for k, amp in ((3, 0.5), (9, 0.3), (31, 0.2)):
+    for k, amp in ((2, 0.5), (6, 0.3), (18, 0.2)):
         noise = rng.random((n, n, 3)).astype(np.float32)
         tex += amp * cv2.GaussianBlur(noise, (0, 0), k / 3.0)
     tex = (tex - tex.min()) / (tex.max() - tex.min())
@@ -24,7 +24,7 @@ def _texture(seed: int, n: int = 512) -> np.ndarray:
 
 def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> Mesh:
     """Ground of side ``size`` (a 16 x 16 grid) plus boxes ``(cx, cy, sx, sy, h)``; UVs
-    are a planar xy projection onto one 512 px noise texture (walls streak vertically),
+    are a planar xy projection onto one 256 px noise texture (walls streak vertically),
     roofs get a second texture so they are not uniform."""
     import trimesh
 
@@ -58,3 +58,8 @@ def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> 
                    Material("building", np.array([0.9, 0.85, 0.8, 1.0], np.float32), _texture(seed + 7))],
         face_object=np.concatenate(objs), object_names=[f"obj{i}" for i in range(len(parts))],
     )
+
+
+def box_corners(cx: float, cy: float, sx: float, sy: float, h: float) -> np.ndarray:
+    """``(8, 3)`` corners of a box ``(cx, cy, sx, sy, h)`` standing on z = 0."""
+    return np.array([[cx + a * sx / 2, cy + b * sy / 2, z] for a in (-1, 1) for b in (-1, 1) for z in (0.0, h)])

@@ -10,7 +10,7 @@ import pytest
 
 from mission.bus import (Bus, BusError, CaptureRequest, Command, CommandAck, Event, Frame, FrameMeta,
                          Intrinsics, Keys, MessageError, PlannerState, PoseAtExposure, PoseHint, RigView,
-                         SiteInfo, Telemetry, decode_jpeg, free_tcp_port, loopback_config)
+                         SiteInfo, Telemetry, free_tcp_port, loopback_config)
 from mission.config import BusConfig
 from planning.config import CameraConfig
 from planning.view import rotation_from_heading_tilt

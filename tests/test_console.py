@@ -4,7 +4,6 @@ Debian's chromium (Playwright, headless) looks at the page and sends commands.""
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 import time
 from pathlib import Path
@@ -118,7 +117,9 @@ def _box_vertices(cx, cy, sx, sy, h):
 
 
 @pytest.mark.browser
-def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, tmp_path: Path):
+def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, box_bundle: Path, tmp_path: Path):
+    from mission.console.server import site_from_bundle
+
     ctrl, url, received = live_console
     page = browser.new_page(viewport={"width": 1400, "height": 900})
     errors: list[str] = []
@@ -126,8 +127,7 @@ def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, t
     page.goto(url)
     page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
 
-    ctrl.publish_site(SiteInfo(name="tiny", bounds_enu=(-60, -60, 60, 60),
-                               footprints=[[(-10, -10), (10, -10), (10, 10), (-10, 10)], [(22, 20), (37, 20), (37, 30), (22, 30)]]))
+    ctrl.publish_site(site_from_bundle(box_bundle, image_px=256))  # T1 top view + footprints
     prior = [(-50.0, -50.0, 100.0), (50.0, -50.0, 100.0), (50.0, 50.0, 100.0), (-50.0, 50.0, 100.0)]
     box = _box_vertices(30, 25, 15, 10, 50)
     ctrl.publish_planner_state(PlannerState(
@@ -153,6 +153,7 @@ def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, t
     page.wait_for_function("(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').length >= 6", timeout=10000)
     page.wait_for_function("document.querySelector('#img-mask').naturalWidth === 128", timeout=10000)
     assert page.locator("#layer-footprints polygon").count() == 2
+    assert page.locator("#site-image").get_attribute("href").startswith("data:image/png;base64,")
     assert page.locator("#vehicle").get_attribute("visibility") == "visible"
     assert "rotate(90)" in page.locator("#vehicle").get_attribute("transform")
     assert page.locator("#st-battery").inner_text().startswith("76")
@@ -180,6 +181,7 @@ def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, t
     assert [c.command for c in received] == ["pause"] and received[0].source == "console"
     assert "state paused" in page.locator("#ack").inner_text()
     page.wait_for_selector("#events li:has-text('operator command: pause')", timeout=5000)
+    assert page.locator("#bus-state").inner_text() == "bus connected"
     shot = tmp_path / "console_live.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 10000
@@ -199,6 +201,8 @@ def test_result_folder_opens_in_the_page(browser, tmp_path: Path):
     j.write_frame(1, 1, encode_jpeg(img), {"pose": {"position_enu": [-40, 0, 100], "heading_deg": 0}, "inliers": 99},
                   diff_mask=np.ones((48, 64), bool), t1_render=img)
     j.record("decision", message="target change_001 explored")
+    j.write_json("site.json", SiteInfo(name="tiny", origin={"lat": geo.lat, "lon": geo.lon, "alt": geo.alt},
+                                       bounds_enu=(-60, -60, 60, 60), footprints=[[(-26, 4), (-14, 4), (-14, 16)]]))
     j.write_summary({"scene": "tiny", "views_flown": 5, "path_length_m": 160.0, "flight_time_s": 40.0, "prior_views": 4,
                      "changes": [r.summary_entry() for r in recs],
                      "timing_s": {"prior_planning": 0.5, "nbv_step_mean": 0.02, "perception_frame_mean": 0.3}})
@@ -211,6 +215,7 @@ def test_result_folder_opens_in_the_page(browser, tmp_path: Path):
         page.goto(url)
         page.wait_for_selector("#layer-hulls polygon.hull[data-id='change_001']", state="attached", timeout=10000)
         assert page.locator("#commands").is_hidden()
+        assert page.locator("#layer-footprints polygon").count() == 1  # site.json of the folder
         assert "views flown5" in page.locator("#summary").inner_text().replace("\t", "").replace("\n", "")
         pts = page.locator("#flown-path").get_attribute("points").split()
         assert len(pts) == 4
@@ -240,6 +245,7 @@ def test_bind_rules_and_token(tmp_path: Path):
         ctrl = Bus(loopback_config(port, listen=True))
         got: list[Command] = []
         ctrl.on_command(lambda c: (got.append(c), CommandAck(id=c.id, command=c.command, accepted=True))[1])
+        ctrl.publish_site(SiteInfo(name="early", bounds_enu=(0, 0, 10, 10)))  # before the console exists
         cfg = RevisitConfig(bus=loopback_config(port, listen=False),
                             console=ConsoleConfig(port=free_tcp_port(), token="s3cret"))
         server = ConsoleServer(cfg)
@@ -252,6 +258,12 @@ def test_bind_rules_and_token(tmp_path: Path):
             async with aiohttp.ClientSession() as http:
                 info = await (await http.get(url + "api/info")).json()
                 assert info["token_required"] is True
+                for _ in range(100):  # a late console reads the latched site
+                    state = await (await http.get(url + "api/state")).json()
+                    if state["site"]:
+                        break
+                    await asyncio.sleep(0.05)
+                assert state["site"]["name"] == "early"
                 r = await http.post(url + "api/command", json={"command": "abort"})
                 assert r.status == 403
                 r = await http.post(url + "api/command", json={"command": "abort"}, headers={"X-Revisit-Token": "wrong"})
@@ -313,3 +325,31 @@ def test_cli_console_bad_result_folder(tmp_path: Path):
 
     r = CliRunner().invoke(app, ["console", "--result", str(tmp_path / "nope")])
     assert r.exit_code == 2 and "no such result folder" in " ".join(r.output.split())
+
+
+def test_console_started_before_the_controller_catches_up():
+    """The console comes up first; the controller appears later and publishes its site and
+    plan before the peers have connected: the console still shows them (latched values)."""
+    port = free_tcp_port()
+    cfg = RevisitConfig(bus=loopback_config(port, listen=True), console=ConsoleConfig(port=free_tcp_port()))
+    st = ServerThread(ConsoleServer(cfg))  # joins tcp/127.0.0.1:<port>, nobody there yet
+    url = st.start()
+    ctrl = Bus(loopback_config(port, listen=True))
+    try:
+        ctrl.publish_site(SiteInfo(name="late", bounds_enu=(0, 0, 50, 50)))
+        ctrl.publish_planner_state(PlannerState(prior_path=[(0, 0, 90), (50, 50, 90)]))
+        import json
+        import urllib.request
+
+        deadline = time.time() + 15
+        state = {}
+        while time.time() < deadline:
+            state = json.loads(urllib.request.urlopen(url + "api/state", timeout=5).read())
+            if state["site"] and state["planner"] and state["bus_connected"]:
+                break
+            time.sleep(0.2)
+        assert state["bus_connected"] is True
+        assert state["site"]["name"] == "late" and state["planner"]["prior_path"][1] == [50, 50, 90]
+    finally:
+        st.stop()
+        ctrl.close()

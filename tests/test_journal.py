@@ -4,7 +4,6 @@ the flight goes and readable after a crash."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

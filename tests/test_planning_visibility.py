@@ -86,3 +86,22 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="finite"):
         visibility_matrix(np.full((1, 3), np.nan), np.zeros((1, 3)), views, CAM)
     assert visibility_matrix(np.zeros((0, 3)), np.zeros((0, 3)), views, CAM).shape == (0, 1)
+
+
+def test_position_masks_match_view_matrix(box_bundle):
+    from planning.visibility import expand_slots, position_visibility, slot_counts
+
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 5.0)
+    v = candidate_views(s.points, 120.0, 25.0, 30.0)
+    scene = m.raycasting_scene()
+    full = visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene)
+    mask, table = position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene)
+    assert table.shape == (len(v) // 5, 5) and mask.shape == (len(s), len(table))
+    counts = slot_counts(mask).toarray()
+    per_position = np.zeros_like(counts)
+    for g, row in enumerate(table):
+        per_position[:, g] = full[:, row].toarray().sum(axis=1)
+    assert np.array_equal(counts, per_position) and counts.max() >= 2
+    pick = np.array([7, 3, 12, len(v) - 1])
+    assert (expand_slots(mask, table, pick) != full[:, pick]).nnz == 0

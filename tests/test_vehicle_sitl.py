@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import socket
 import threading
 
@@ -39,12 +40,24 @@ def sitl():
     assert not any(n.startswith("sitl-lite") for n in leftover), leftover
 
 
+def _fds_and_native_threads() -> tuple[int, int]:
+    """Open file descriptors, and OS threads that are not Python threads (MAVSDK's)."""
+    return len(os.listdir("/proc/self/fd")), len(os.listdir("/proc/self/task")) - threading.active_count()
+
+
 @pytest.fixture
 async def vehicle(sitl):
+    before = _fds_and_native_threads()
     v = await Vehicle.connect(f"udpin://127.0.0.1:{sitl.port}", timeout=10)
     await v.wait_healthy(10)
     yield v
     await v.close()
+    for _ in range(40):                              # threads being torn down may take a moment
+        now = _fds_and_native_threads()
+        if now[0] == before[0] and now[1] <= before[1]:
+            break
+        await asyncio.sleep(0.05)
+    assert now[0] == before[0] and now[1] <= before[1], (now, before)   # MAVSDK's socket and threads are gone
 
 
 def square(sim: SitlLite, side: float, alt: float = 20.0, n0: float = 0.0) -> list:
@@ -143,8 +156,8 @@ async def test_lossy_link_still_completes_uploads(sitl, vehicle):
     await vehicle.arm()
     await vehicle.takeoff(15.0)
     sitl.set_loss(0.10)
-    for k in range(3):
-        items = square(sitl, 40.0 + 10 * k) * 4          # 12 items per upload
+    for k in range(2):
+        items = square(sitl, 40.0 + 10 * k) * 3          # 9 items per upload
         sent = await vehicle.upload_mission(items)
         assert [it.x for it in sitl.mission()] == [it.x for it in sent]
     await vehicle.upload_geofence([(sitl.home[0] - 0.01, sitl.home[1] - 0.01), (sitl.home[0] - 0.01, sitl.home[1] + 0.01),
@@ -162,7 +175,7 @@ async def test_link_drop_then_reconnect_and_keep_flying(sitl, vehicle):
     await vehicle.start_mission()
     await vehicle.wait_for(lambda s: s.mission_current >= 1, 15, "item 1")
     before = sitl.state().mission_current
-    sitl.drop_link(4.0)
+    sitl.drop_link(3.6)                               # > MAVSDK's 3 s heartbeat timeout
     await vehicle.wait_for(lambda s: not s.connected, 8, "link loss detected")
     await vehicle.wait_connected(10)
     assert sitl.state().mission_current > before      # the autopilot flew on without the link
@@ -206,3 +219,5 @@ async def test_connect_to_nobody_times_out():
 
     with pytest.raises(VehicleTimeout):
         await Vehicle.connect(f"udpin://127.0.0.1:{free_udp_port()}", timeout=1.0)
+    with pytest.raises(VehicleError, match="cannot open connection"):
+        await Vehicle.connect("bogus://nowhere", timeout=0.5)

@@ -21,6 +21,7 @@ import hmac
 import ipaddress
 import json
 import logging
+import signal
 import time
 from collections import deque
 from pathlib import Path
@@ -76,6 +77,7 @@ class ConsoleState:
         self.events: deque[dict] = deque(maxlen=MAX_EVENTS)
         self.acks: deque[dict] = deque(maxlen=50)
         self.result: dict | None = None
+        self.bus_connected = False
 
     def add_position(self, p) -> bool:
         if p is None:
@@ -93,7 +95,7 @@ class ConsoleState:
     def snapshot(self) -> dict[str, Any]:
         return {"mode": self.mode, "site": self.site, "planner": self.planner, "telemetry": self.telemetry,
                 "flown": self.flown, "images": {k: {"v": v, **self.image_meta.get(k, {})} for k, v in self.image_version.items()},
-                "frame": self.frame, "events": list(self.events), "acks": list(self.acks), "result": self.result}
+                "frame": self.frame, "bus_connected": self.bus_connected, "events": list(self.events), "acks": list(self.acks), "result": self.result}
 
 
 # --------------------------------------------------------------------------- result folder
@@ -184,6 +186,7 @@ class ConsoleServer:
         self._clients: dict[Any, asyncio.Queue] = {}
         self._runner = None
         self._subs: list = []
+        self._watch_task: asyncio.Task | None = None
         self.url: str | None = None
 
     # -- lifecycle
@@ -221,10 +224,12 @@ class ConsoleServer:
         host = self.host if ":" not in self.host else f"[{self.host}]"
         self.url = f"http://{host}:{port}/"
         if self.state.mode == "live":
-            asyncio.get_running_loop().create_task(self._fetch_latched())
+            self._watch_task = asyncio.get_running_loop().create_task(self._watch_bus())
         return self.url
 
     async def stop(self) -> None:
+        if self._watch_task is not None:
+            self._watch_task.cancel()
         for q in list(self._clients.values()):
             q.put_nowait(None)
         for ws in list(self._clients):
@@ -262,16 +267,37 @@ class ConsoleServer:
             self._bus.close()
             self._bus = None
 
+    async def _watch_bus(self) -> None:
+        """Follow the bus connection (shown on the page); on every (re)connection read the
+        latched site, plan and telemetry, so a console started before or after the
+        controller, or cut off for a while, catches up."""
+        was = None
+        while self._bus is not None:
+            now = self._bus.connected()
+            if now != was:
+                self.state.bus_connected = now
+                self._push("bus", {"connected": now})
+                if now:
+                    await self._fetch_latched()
+                was = now
+            await asyncio.sleep(0.5)
+
     async def _fetch_latched(self) -> None:
-        """A console that starts mid-flight: read the latched site, plan and telemetry."""
-        for topic, handler in (("site", self._on_site), ("planner/state", self._on_planner), ("telemetry", self._on_telemetry)):
-            try:
-                value = await self._bus.fetch_latest(topic, timeout=1.0)
-            except Exception as exc:
-                log.debug("no latched %s: %s", topic, exc)
-                continue
-            if value is not None and getattr(self.state, {"planner/state": "planner"}.get(topic, topic)) is None:
-                handler(value)
+        attr = {"site": "site", "planner/state": "planner", "telemetry": "telemetry"}
+        handlers = {"site": self._on_site, "planner/state": self._on_planner, "telemetry": self._on_telemetry}
+        for _attempt in range(3):  # the controller's queryables may need a moment to propagate
+            missing = [t for t in attr if getattr(self.state, attr[t]) is None]
+            if not missing or self._bus is None:
+                return
+            for topic in missing:
+                try:
+                    value = await self._bus.fetch_latest(topic, timeout=1.0)
+                except Exception as exc:
+                    log.debug("no latched %s: %s", topic, exc)
+                    continue
+                if value is not None and getattr(self.state, attr[topic]) is None:
+                    handlers[topic](value)
+            await asyncio.sleep(0.3)
 
     # -- bus -> state -> browsers
     def _push(self, kind: str, data: Any) -> None:
@@ -466,40 +492,37 @@ def site_from_bundle(scene_dir: Path, image_px: int = 768):
 
 
 def _topdown_image(mesh, px: int):
-    """``(H, W, 3)`` uint8 orthographic top view: per-pixel face colour (base colour x vertex colour),
-    shaded by height, ray-cast with open3d. North up."""
+    """``(H, W, 3)`` uint8 orthographic top view of ``mesh``, north up, covering its xy bounds:
+    the T1 albedo (``perception.render.Renderer.sample_albedo``: base colour x texture x
+    vertex colour) at each pixel's top-most hit, shaded by height. Ray-cast with open3d."""
     import numpy as np
+    import open3d as o3d
 
     (xmin, ymin, zmin), (xmax, ymax, zmax) = mesh.bounds
     w = max(xmax - xmin, 1e-6)
     h = max(ymax - ymin, 1e-6)
     W = int(px)
     H = max(1, int(round(px * h / w)))
-    xs = xmin + (np.arange(W) + 0.5) * w / W
-    ys = ymax - (np.arange(H) + 0.5) * h / H
-    gx, gy = np.meshgrid(xs, ys)
+    gx, gy = np.meshgrid(xmin + (np.arange(W) + 0.5) * w / W, ymax - (np.arange(H) + 0.5) * h / H)
     rays = np.zeros((H * W, 6), np.float32)
-    rays[:, 0] = gx.ravel()
-    rays[:, 1] = gy.ravel()
-    rays[:, 2] = zmax + 10.0
-    rays[:, 5] = -1.0
-    import open3d as o3d
-
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = gx.ravel(), gy.ravel(), zmax + 10.0, -1.0
     hit = mesh.raycasting_scene().cast_rays(o3d.core.Tensor(rays))
-    fid = hit["primitive_ids"].numpy().astype(np.int64)
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
-    base = np.array([mat.base_color[:3] for mat in mesh.materials] or [[0.6, 0.6, 0.6]], dtype=np.float32)
-    tex_mean = np.array([(mat.texture.reshape(-1, 3).mean(axis=0) / 255.0) if mat.texture is not None else np.ones(3)
-                         for mat in mesh.materials] or [np.ones(3)], dtype=np.float32)
-    face_rgb = base[mesh.face_material] * tex_mean[mesh.face_material]
-    face_rgb *= mesh.vertex_colors[mesh.faces][:, :, :3].mean(axis=1)
-    rgb = np.full((H * W, 3), 0.15, np.float32)
-    rgb[ok] = face_rgb[fid[ok]]
-    z = (zmax + 10.0) - t
-    shade = np.ones(H * W, np.float32)
-    shade[ok] = 0.7 + 0.3 * np.clip((z[ok] - zmin) / max(zmax - zmin, 1e-6), 0, 1)
-    return (np.clip(rgb * shade[:, None], 0, 1) * 255).astype(np.uint8).reshape(H, W, 3)
+    fid = hit["primitive_ids"].numpy().astype(np.int64)[ok]
+    bary = hit["primitive_uvs"].numpy()[ok]
+    try:
+        from perception.render import Renderer
+
+        albedo = Renderer(mesh, lighting="baked").sample_albedo(fid, bary)
+    except (ImportError, AttributeError) as exc:  # no renderer: flat material colours
+        log.debug("top view without textures: %s", exc)
+        base = np.array([m.base_color[:3] for m in mesh.materials] or [[0.6, 0.6, 0.6]], np.float32)
+        albedo = base[np.minimum(mesh.face_material[fid], len(base) - 1)]
+    rgb = np.full((H * W, 3), 0.1, np.float32)
+    z = (zmax + 10.0) - t[ok]
+    rgb[ok] = albedo * (0.75 + 0.25 * np.clip((z - zmin) / max(zmax - zmin, 1e-6), 0, 1))[:, None]
+    return (np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(H, W, 3)
 
 
 # --------------------------------------------------------------------------- entry point
@@ -523,10 +546,18 @@ def run_console(config: Path | None = None, result: Path | None = None) -> None:
         out.print(f"[bold green]Revisit console[/] on [link={url}]{url}[/] ({what}); Ctrl-C to stop")
         if server.token:
             out.print("commands need the access token (console.token): open the page with #token=<token>")
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+            except (NotImplementedError, RuntimeError):  # not the main thread / platform
+                pass
         try:
-            await asyncio.Event().wait()
+            await stop.wait()
         finally:
             await server.stop()
+        out.print("console stopped")
 
     try:
         asyncio.run(main())

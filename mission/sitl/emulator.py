@@ -63,9 +63,9 @@ import struct
 import threading
 import time
 import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from pymavlink.dialects.v20 import common as mav
 
@@ -97,6 +97,7 @@ from mission.mission_items import (
 )
 
 BANNER = "sitl-lite: MAVLink autopilot emulator for tests and rehearsal - not a flight controller"
+STATUS_BANNER = "sitl-lite test emulator: not a flight controller"  # STATUSTEXT: <= 50 chars
 
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
 EARTH_R = 6378137.0
@@ -229,6 +230,7 @@ class _Transfer:
     last_progress_wall: float = 0.0
     fail_after: int | None = None
     fail_result: int = mav.MAV_MISSION_ERROR
+    addr: tuple[str, int] | None = None
 
 
 @dataclass
@@ -266,13 +268,23 @@ class SitlLite:
                  gcs_host: str = "127.0.0.1", system_id: int = 1, cruise_speed_m_s: float = 10.0,
                  climb_speed_m_s: float = 3.0, max_accel_m_s2: float = 3.0, yaw_rate_deg_s: float = 60.0,
                  takeoff_altitude_m: float = 20.0, battery_capacity_wh: float = 90.0, power_w: float = 350.0,
-                 rate_hz: float = 50.0, seed: int = 0, log: Callable[[str], None] | None = None) -> None:
+                 rate_hz: float = 50.0, seed: int = 0, extra_ports: Sequence[int] = (),
+                 index_after_upload: str = "reset", log: Callable[[str], None] | None = None) -> None:
         if speedup <= 0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
+        if index_after_upload not in ("reset", "keep_if_same"):
+            raise ValueError(f"index_after_upload must be 'reset' or 'keep_if_same', got {index_after_upload!r}")
+        # "reset": PX4 with PR 28775, every accepted mission upload restarts at item 0;
+        # "keep_if_same": older PX4, re-uploading the mission it holds keeps the index
+        self.index_after_upload = index_after_upload
         if not (-90 <= home[0] <= 90 and -180 <= home[1] <= 180):
             raise ValueError(f"home lat/lon out of range: {home}")
         self.port = int(port)
         self.gcs = (gcs_host, self.port)
+        # telemetry goes to every destination (PX4 SITL has several MAVLink instances, e.g.
+        # one for the ground station and one for a camera node); replies go to the asker
+        self.destinations = [self.gcs] + [(gcs_host, int(p)) for p in extra_ports]
+        self._reply_addr: tuple[str, int] | None = None
         self.speedup = float(speedup)
         self.system_id = int(system_id)
         self.rate_hz = float(rate_hz)
@@ -468,17 +480,23 @@ class SitlLite:
         if self._log is not None:
             self._log(text)
 
-    def _send(self, msg: Any) -> None:
+    def _send(self, msg: Any, to: tuple[str, int] | None = None) -> None:
+        """Send to ``to``, or to every destination; lost when the link is down or by chance."""
         sock = self._sock
         if sock is None:
             return
         if time.monotonic() < self._link_down_until or (self._loss and self._rng.random() < self._loss):
             return
-        try:
-            sock.sendto(msg.pack(self._enc), self.gcs)
-            self._tx_count += 1
-        except OSError:
-            pass  # nobody listening yet (ICMP unreachable): keep going, like a radio
+        data = msg.pack(self._enc)
+        for dest in ([to] if to is not None else self.destinations):
+            try:
+                sock.sendto(data, dest)
+                self._tx_count += 1
+            except OSError:
+                pass  # nobody listening yet (ICMP unreachable): keep going, like a radio
+
+    def _reply(self, msg: Any) -> None:
+        self._send(msg, self._reply_addr)
 
     def _statustext(self, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
         self._send(self._enc.statustext_encode(severity, text[:50].encode()))
@@ -486,7 +504,7 @@ class SitlLite:
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
         last = time.monotonic()
-        self._statustext(BANNER[:50], mav.MAV_SEVERITY_NOTICE)
+        self._statustext(STATUS_BANNER, mav.MAV_SEVERITY_NOTICE)
         while not self._stop.is_set():
             now = time.monotonic()
             wait = max(0.0, period - (now - last))
@@ -525,6 +543,7 @@ class SitlLite:
                     continue
                 self._rx_count += 1
                 with self._lock:
+                    self._reply_addr = addr
                     try:
                         self._handle(m)
                     except Exception as exc:  # a bad packet must never kill the vehicle
@@ -536,7 +555,7 @@ class SitlLite:
         if t == "HEARTBEAT":
             if m.type == mav.MAV_TYPE_GCS or m.autopilot == mav.MAV_AUTOPILOT_INVALID:
                 if self._last_gcs_hb is None:
-                    self._statustext(BANNER[:50], mav.MAV_SEVERITY_NOTICE)
+                    self._statustext(STATUS_BANNER, mav.MAV_SEVERITY_NOTICE)
                     self._next.clear()  # a ground station appeared: send every stream now
                 self._last_gcs_hb = time.monotonic()
                 if self._dll_failsafe:
@@ -552,11 +571,11 @@ class SitlLite:
 
     # ------------------------------------------------------------------ mission protocol (vehicle side)
     def _ack(self, m: Any, result: int, mission_type: int) -> None:
-        self._send(self._enc.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), result, mission_type))
+        self._reply(self._enc.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(), result, mission_type))
 
     def _request(self, tr: _Transfer, seq: int) -> None:
         tr.last_request_wall = time.monotonic()
-        self._send(self._enc.mission_request_int_encode(tr.sysid, tr.compid, seq, tr.mission_type))
+        self._send(self._enc.mission_request_int_encode(tr.sysid, tr.compid, seq, tr.mission_type), tr.addr)
 
     def _on_mission_count(self, m: Any) -> None:
         mtype = int(getattr(m, "mission_type", 0))
@@ -586,7 +605,8 @@ class SitlLite:
             self._ack(m, mav.MAV_MISSION_ACCEPTED, mtype)
             return
         now = time.monotonic()
-        tr = _Transfer(mtype, int(m.count), m.get_srcSystem(), m.get_srcComponent(), last_progress_wall=now)
+        tr = _Transfer(mtype, int(m.count), m.get_srcSystem(), m.get_srcComponent(), last_progress_wall=now,
+                       addr=self._reply_addr)
         if rej is not None:
             rej.remaining -= 1
             tr.fail_after, tr.fail_result = rej.after_items, rej.result
@@ -609,8 +629,10 @@ class SitlLite:
                 self._ack(m, mav.MAV_MISSION_ACCEPTED, mtype)  # our ACK was lost: say it again
             return
         expected = len(tr.items)
-        if m.seq != expected:
-            self._request(tr, expected)  # duplicate or out of order: ask for the one we need
+        if m.seq < expected:
+            return  # a duplicate (answer to a repeated request): ignore, as PX4 does
+        if m.seq > expected:
+            self._request(tr, expected)  # out of order: ask for the one we need
             return
         item = MissionItem(int(m.seq), int(m.frame), int(m.command), int(m.current), int(m.autocontinue),
                            float(m.param1), float(m.param2), float(m.param3), float(m.param4), x, y, float(m.z), mtype)
@@ -654,12 +676,18 @@ class SitlLite:
 
     def _commit(self, mtype: int, items: list[MissionItem], sysid: int) -> None:
         """Replace a stored list at once (the mission is never half new)."""
+        unchanged = mtype == MISSION_TYPE_MISSION and len(items) == len(self.missions[mtype]) and all(
+            a.same_as(b) for a, b in zip(items, self.missions[mtype]))
         self.missions[mtype] = list(items)
         self._last_done = (mtype, len(items), sysid, time.monotonic())
         self.uploads_accepted += 1
         self._event(f"upload accepted: type {mtype}, {len(items)} items")
         if mtype != MISSION_TYPE_MISSION:
             self._fence_breached = False
+            return
+        if unchanged and self.index_after_upload == "keep_if_same" and items:
+            self._event("identical mission re-uploaded: index kept (PX4 before PR 28775)")
+            self._send_mission_current()
             return
         # PX4: a new mission restarts at item 0; in MISSION mode it is flown at once.
         self.current = 0
@@ -680,7 +708,7 @@ class SitlLite:
         if mtype not in self.missions:
             self._ack(m, mav.MAV_MISSION_UNSUPPORTED, mtype)
             return
-        self._send(self._enc.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), len(self.missions[mtype]), mtype))
+        self._reply(self._enc.mission_count_encode(m.get_srcSystem(), m.get_srcComponent(), len(self.missions[mtype]), mtype))
 
     def _send_item(self, m: Any, seq: int) -> None:
         mtype = int(getattr(m, "mission_type", 0))
@@ -690,7 +718,7 @@ class SitlLite:
             return
         it = items[seq]
         cur = int(mtype == MISSION_TYPE_MISSION and seq == min(self.current, len(items) - 1))
-        self._send(self._enc.mission_item_int_encode(m.get_srcSystem(), m.get_srcComponent(), it.seq, it.frame, it.command,
+        self._reply(self._enc.mission_item_int_encode(m.get_srcSystem(), m.get_srcComponent(), it.seq, it.frame, it.command,
                                                      cur, it.autocontinue, it.param1, it.param2, it.param3, it.param4,
                                                      it.x, it.y, it.z, mtype))
 
@@ -735,7 +763,8 @@ class SitlLite:
         if now - tr.last_progress_wall > TRANSFER_TIMEOUT_S:
             self._transfer = None
             self._event(f"upload of type {tr.mission_type} timed out after {len(tr.items)}/{tr.count} items")
-            self._send(self._enc.mission_ack_encode(tr.sysid, tr.compid, mav.MAV_MISSION_OPERATION_CANCELLED, tr.mission_type))
+            self._send(self._enc.mission_ack_encode(tr.sysid, tr.compid, mav.MAV_MISSION_OPERATION_CANCELLED,
+                                                    tr.mission_type), tr.addr)
         elif now - tr.last_request_wall > REQUEST_RETRY_S:
             self._request(tr, len(tr.items))
 
@@ -760,14 +789,14 @@ class SitlLite:
         if m.param_index >= 0:
             names = list(self.params)
             if m.param_index < len(names):
-                self._send(self._param_value(names[m.param_index]))
+                self._reply(self._param_value(names[m.param_index]))
             return
         if name in self.params:
-            self._send(self._param_value(name))
+            self._reply(self._param_value(name))
 
     def _on_param_request_list(self, m: Any) -> None:
         for name in self.params:
-            self._send(self._param_value(name))
+            self._reply(self._param_value(name))
 
     def _on_param_set(self, m: Any) -> None:
         name = m.param_id.decode() if isinstance(m.param_id, bytes) else m.param_id
@@ -789,7 +818,7 @@ class SitlLite:
 
     # ------------------------------------------------------------------ commands
     def _cmd_ack(self, m: Any, command: int, result: int) -> None:
-        self._send(self._enc.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        self._reply(self._enc.command_ack_encode(command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
 
     def _on_command_long(self, m: Any) -> None:
         p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
@@ -1254,15 +1283,6 @@ class SitlLite:
 
     def _telemetry(self, now: float) -> None:
         ms = int(self.sim_t * 1000) & 0xFFFFFFFF
-        if self._due("hb", 1.0, now):
-            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self.mode != MODE_POSCTL:
-                base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
-            if self.armed:
-                base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-            status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
-            self._send(self._enc.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
-                                                  px4_custom_mode(self.mode), status))
         if self._due("pos", 0.1, now):
             lat, lon, alt = self._geodetic()
             self._send(self._enc.global_position_int_encode(
@@ -1315,8 +1335,19 @@ class SitlLite:
                 mav.MAV_LANDED_STATE_IN_AIR)
             self._send(self._enc.extended_sys_state_encode(mav.MAV_VTOL_STATE_MC, landed_state))
             self._send_mission_current()
-        if self._due("home", 1.0, now):
+        if self._due("home", 0.5, now):
             self._send_home()
+        # last, so that MAVSDK (which reports health and mode on HEARTBEAT) sees this tick's SYS_STATUS;
+        # 5 Hz until a ground station is heard (quick discovery), then PX4's 1 Hz
+        if self._due("hb", 1.0 if self._last_gcs_hb is not None else 0.2, now):
+            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
+            if self.mode != MODE_POSCTL:
+                base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
+            if self.armed:
+                base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+            status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+            self._send(self._enc.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                                                  px4_custom_mode(self.mode), status))
 
 
 def _quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -1360,9 +1391,10 @@ def sitl_from_config(config: Any = None, *, scene: Path | None = None, port: int
 
 
 def run_sitl_lite(config: Path | None = None, scene: Path | None = None, port: int = 14540, speedup: float = 1.0,
-                  *, duration_s: float | None = None) -> None:
+                  *, extra_ports: Sequence[int] = (), duration_s: float | None = None) -> None:
     """``revisit sitl-lite``: run the emulator until Ctrl-C (or ``duration_s``), showing
-    the vehicle state with rich."""
+    the vehicle state with rich. ``extra_ports``: more UDP ports on 127.0.0.1 that get the
+    telemetry (a camera node reading the pose), like PX4 SITL's extra MAVLink instances."""
     from rich.console import Console
     from rich.live import Live
 
@@ -1375,7 +1407,7 @@ def run_sitl_lite(config: Path | None = None, scene: Path | None = None, port: i
         raise RevisitError(f"--speedup must be > 0, got {speedup}")
     cfg = load_config(config)
     console = Console()
-    sim = sitl_from_config(cfg, scene=scene, port=port, speedup=speedup)
+    sim = sitl_from_config(cfg, scene=scene, port=port, speedup=speedup, extra_ports=extra_ports)
     console.print(f"[bold yellow]{BANNER}[/]")
     lat, lon, alt = sim.home
     console.print(f"home {lat:.6f}, {lon:.6f}, {alt:.1f} m AMSL; sending to udp://127.0.0.1:{port} "

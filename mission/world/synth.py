@@ -9,7 +9,7 @@ vehicles, boats. Node names carry the UrbanBIS labels (``labels.from: names``).
 
 T1 is a *reconstruction* of the city at time T1 (``t1_lighting: baked``): half-resolution
 blurred textures (10 cm per texel), its capture-time sun and shadows baked into COLOR_0,
-simplified geometry (no rooftop units, coarse crowns) subdivided to ~4 m and displaced by
+simplified geometry (no rooftop units, smooth crowns) subdivided to ~6 m and displaced by
 a smooth 0.2-0.5 m noise field. T2 is the world at time T2 (``t2_lighting: none``):
 full-detail albedo (5 cm per texel) with reseeded fine detail and wear, other vehicle
 positions, and the ground-truth changes: buildings added, removed, modified (raised or
@@ -204,14 +204,21 @@ class Terrain:
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        return self.base(xy) - self.river_depth(xy) - self.pit_depth(xy)
+        z = self.base(xy) - self.river_depth(xy)
+        if self.layout.river is not None:  # the bed stays >= 2 m under the water
+            d = np.abs(xy[:, 1] - self.layout.river_y(xy[:, 0]))
+            cap = self.water_level - 2.0 + 4.0 * np.clip((d - self.layout.river[3]) / 6.0, 0.0, 1.0)
+            z = np.where(d < self.layout.river[3] + 6.0, np.minimum(z, cap), z)
+        return z - self.pit_depth(xy)
 
     @property
     def water_level(self) -> float:
-        lay = self.layout
-        x = np.linspace(-lay.size / 2, lay.size / 2, 200)
-        xy = np.stack([x, lay.river_y(x)], 1)
-        return float(self.base(xy).min() - 1.2)
+        if getattr(self, "_wl", None) is None:
+            lay = self.layout
+            x = np.linspace(-lay.size / 2, lay.size / 2, 200)
+            xy = np.stack([x, lay.river_y(x)], 1)
+            self._wl = float(self.base(xy).min() - 1.2)
+        return self._wl
 
 
 def _split_lots(rect: np.ndarray, rng: np.random.Generator, max_side: float) -> list[np.ndarray]:
@@ -248,7 +255,7 @@ def _building_for_lot(bid: int, lot: np.ndarray, rng: np.random.Generator, size:
         return None
     centre_d = math.hypot((x0 + x1) / 2, (y0 + y1) / 2) / (size / 2)
     tall = rng.random() < (0.16 + tall_bias) * (1.4 - centre_d) and min(w, h) >= 16.0
-    tint = rng.uniform(0.85, 1.12, 3) * rng.uniform(0.85, 1.1)
+    tint = rng.uniform(0.93, 1.07, 3) * rng.uniform(0.82, 1.12)
     if tall:
         side = min(w, h, rng.uniform(20, 34))
         cx, cy = (fx0 + fx1) / 2, (fy0 + fy1) / 2
@@ -367,6 +374,42 @@ class Change:
     hull: tuple[np.ndarray, np.ndarray] | None = None
 
 
+def _annex_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray | None:
+    """A rectangular extension (6-14 m deep) on one of the building's walls (longest
+    first), or None where every candidate would touch another building, a road, the
+    river or the site border."""
+    import shapely.geometry as sg
+
+    fp = b.footprint
+    x, y = fp[:, 0], fp[:, 1]
+    if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
+        fp = fp[::-1]
+    edges = sorted([(fp[i], fp[(i + 1) % len(fp)]) for i in range(len(fp))], key=lambda e: -float(np.linalg.norm(e[1] - e[0])))
+    h = lay.size / 2
+    blockers = [sg.Polygon(o.footprint) for o in others if o.id != b.id]
+    blockers += [sg.box(-h, c - w / 2 - 2, h, c + w / 2 + 2) for c, w in lay.roads_x]
+    blockers += [sg.box(c - w / 2 - 2, -h, c + w / 2 + 2, h) for c, w in lay.roads_y]
+    if lay.river is not None:
+        xs = np.linspace(-h, h, 80)
+        ry = lay.river_y(xs)
+        wr = lay.river[3] + 8
+        blockers.append(sg.Polygon(np.concatenate([np.stack([xs, ry - wr], 1), np.stack([xs, ry + wr], 1)[::-1]])))
+    site = sg.box(-h + 2, -h + 2, h - 2, h - 2)
+    base_ext = float(np.random.default_rng(b.id).uniform(10, 14))
+    for a, c in edges[:4]:
+        L = float(np.linalg.norm(c - a))
+        if L < 8:
+            continue
+        t = (c - a) / L
+        n = np.array([t[1], -t[0]])  # outward for a counter-clockwise footprint
+        for ext in (base_ext, 9.0, 6.5):
+            annex = np.array([a, a + n * ext, c + n * ext, c])  # counter-clockwise
+            poly = sg.Polygon(annex).buffer(1.5)
+            if site.contains(poly) and not any(poly.intersects(o) for o in blockers):
+                return annex
+    return None
+
+
 def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple[list[Building], list[Change]]:
     """Choose the ground-truth changes; returns the T2 building list and the changes
     (hulls are filled in once geometry exists)."""
@@ -377,12 +420,13 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
                  and min(lot[2] - lot[0], lot[3] - lot[1]) >= 22]
     rng.shuffle(free_lots)
     next_id = max([b.id for b in lay.buildings], default=-1) + 1
-    order = list(rng.permutation(len(lay.buildings)))
+    order = [lay.buildings[k].id for k in rng.permutation(len(lay.buildings))]  # T1 buildings only
 
     def pick(pred) -> Building | None:
+        by_id = {b.id: b for b in t2}
         for k in order:
-            b = t2[k]
-            if b.id not in used and pred(b):
+            b = by_id.get(k)
+            if b is not None and b.id not in used and pred(b):
                 used.add(b.id)
                 return b
         return None
@@ -427,15 +471,9 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
                 continue
             what = "removed"
         if what == "extended":
-            b = pick(lambda b: len(b.footprint) == 4 and b.roof in ("flat", "stepped", "gable", "hip"))
+            b = pick(lambda b: b.annex is None and _annex_for(b, t2, lay) is not None)
             if b is not None:
-                fp = b.footprint
-                x0, y0 = fp.min(0)
-                x1, y1 = fp.max(0)
-                ext = float(rng.uniform(8, 14))
-                side = int(rng.integers(4))
-                annex = [_rect(x1, y0, x1 + ext, y1), _rect(x0 - ext, y0, x0, y1), _rect(x0, y1, x1, y1 + ext), _rect(x0, y0 - ext, x1, y0)][side]
-                b.annex = annex
+                b.annex = _annex_for(b, t2, lay)
                 b.annex_storeys = max(2, b.storeys - int(rng.integers(0, 3))) if b.roof == "flat" else max(2, b.storeys)
                 changes.append(Change(cid, "modified", "extended", b.id))
                 continue
@@ -464,6 +502,9 @@ def _prism(poly: np.ndarray, z0: float, z1: float, rng, with_top: bool = True) -
     import trimesh
 
     walls, roofs = [], []
+    x, y = poly[:, 0], poly[:, 1]
+    if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:  # make it counter-clockwise
+        poly = poly[::-1]
     k = len(poly)
     u0 = rng.uniform(0, tx.TILE_M)
     acc = 0.0
@@ -572,13 +613,11 @@ def building_parts(b: Building, terrain: Terrain, rng: np.random.Generator, deta
     return parts
 
 
-def building_volume_points(b: Building, terrain: Terrain) -> np.ndarray:
-    """``(N, 3)`` corner points of the building's volume from ground to roof (hull input)."""
-    parts = building_parts(replace(b), terrain, np.random.default_rng(0), detailed=False)
-    v = np.concatenate([p.vertices for p in parts])
-    v = v.copy()
-    v[:, 2] = np.maximum(v[:, 2], b.base_z + 0.6 - 0.5)  # from (just below) the ground
-    return v
+def building_volume_points(b: Building, terrain: Terrain, seed: int) -> np.ndarray:
+    """``(N, 3)`` corner points of the building's volume (rooftop units included) from
+    ground to roof: the hull input. ``seed`` is the world seed (same units as in T2)."""
+    parts = building_parts(replace(b), terrain, np.random.default_rng([seed, 1000 + b.id]), detailed=True)
+    return np.concatenate([p.vertices for p in parts])  # walls start 0.6 m under the ground
 
 
 def terrain_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, t2: bool) -> list[Part]:
@@ -714,7 +753,7 @@ def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed
 
     if not lay.trees:
         return []
-    ico = trimesh.creation.icosphere(subdivisions=2 if detailed else 1)
+    ico = trimesh.creation.icosphere(subdivisions=1)
     iv, iface = np.asarray(ico.vertices), np.asarray(ico.faces, np.int64)
     cells: dict[tuple[int, int], list[Part]] = {}
     tr = np.asarray(lay.trees)
@@ -722,7 +761,8 @@ def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed
     for (x, y, r, h), z in zip(lay.trees, gz):
         tr_rng = np.random.default_rng([int(abs(x) * 100), int(abs(y) * 100)])  # same tree in T1 and T2
         r = r * growth
-        lump = 1.0 + 0.18 * tr_rng.standard_normal(len(iv)) if detailed else 1.0 + 0.1 * tr_rng.standard_normal(len(iv))
+        # T2: lumpy crowns; T1 (a reconstruction): smooth blobs
+        lump = 1.0 + (0.14 if detailed else 0.03) * tr_rng.standard_normal(len(iv))
         crown_h = max(2.5, (h - 2.0) * 0.9)
         v = iv * lump[:, None] * np.array([r, r, crown_h / 2])
         v += (x, y, z + h - crown_h / 2)
@@ -811,7 +851,7 @@ def _subdivide_part(p: Part, max_edge: float) -> Part:
 
     e = p.vertices[p.faces]
     longest = np.linalg.norm(e - np.roll(e, 1, axis=1), axis=2).max()
-    k = int(min(5, max(0, math.ceil(math.log2(max(longest, 1e-9) / max_edge)))))
+    k = int(min(4, max(0, math.ceil(math.log2(max(longest, 1e-9) / max_edge)))))
     v, f, uv, col = p.vertices, p.faces, p.uv, p.color
     for _ in range(k):
         v, f, attrs = trimesh.remesh.subdivide(v, f, vertex_attributes={"uv": uv, "col": col})
@@ -819,7 +859,7 @@ def _subdivide_part(p: Part, max_edge: float) -> Part:
     return replace(p, vertices=v, faces=np.asarray(f, np.int64), uv=np.asarray(uv, np.float32), color=np.asarray(col, np.float32))
 
 
-def _reconstruct(parts: list[Part], rng: np.random.Generator, max_edge: float = 4.0) -> list[Part]:
+def _reconstruct(parts: list[Part], rng: np.random.Generator, max_edge: float = 6.0) -> list[Part]:
     """Subdivide and displace by a smooth ~0.3 m noise field (the same at coincident
     points, so no cracks open)."""
     fields = [Field2(rng, (2.5, 9.0), waves=10, dim=3) for _ in range(3)]
@@ -934,18 +974,8 @@ def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(h.vertices), np.asarray(h.faces)
 
 
-@dataclass
-class World:
-    """The generated city in both states (for tests / tools that need more than the bundle)."""
-
-    layout: Layout
-    t1_buildings: list[Building]
-    t2_buildings: list[Building]
-    changes: list[Change]
-
-
 def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change], out: Path, name: str, seed: int,
-                texture_px: int = 1024, progress: Callable[[str], None] | None = None) -> Path:
+                texture_px: int = 1024, progress: Callable[[str], None] | None = None, origin: dict | None = None) -> Path:
     """Geometry, textures, light and hulls of both states -> a scene bundle in ``out``."""
     import trimesh
     import yaml
@@ -953,13 +983,12 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     say = progress or (lambda s: None)
     out = Path(out)
     (out / "changes").mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng([seed, 7])
     terrain1 = Terrain(lay, np.random.default_rng([seed, 1]))
     terrain2 = Terrain(lay, np.random.default_rng([seed, 1]))
     terrain2.pit = lay.pit
     t1_b = lay.buildings
 
-    def common(terrain, rr, detailed, buildings, veh_seed, growth):
+    def common(terrain, detailed, buildings, veh_seed, growth):
         parts = terrain_parts(lay, terrain, np.random.default_rng([seed, 11]), t2=detailed)
         roads, bridges = road_parts(lay, terrain, np.random.default_rng([seed, 12]))
         parts += roads + bridges + water_parts(lay, terrain, np.random.default_rng([seed, 13]))
@@ -971,13 +1000,13 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
         return parts
 
     say("T1 geometry (reconstruction)")
-    p1 = common(terrain1, rng, False, t1_b, 20, 1.0)
+    p1 = common(terrain1, False, t1_b, 20, 1.0)
     _large_scale_variation(p1, np.random.default_rng([seed, 30]))
     p1 = _reconstruct(p1, np.random.default_rng([seed, 31]))
     say("T1 baked light")
     bake_light(p1, T1_SUN)
     say("T2 geometry")
-    p2 = common(terrain2, rng, True, t2_buildings, 40, 1.04)
+    p2 = common(terrain2, True, t2_buildings, 40, 1.04)
     _large_scale_variation(p2, np.random.default_rng([seed, 30]))
     _large_scale_variation(p2, np.random.default_rng([seed, 32]), amp=0.04)  # wear since T1
     say("textures")
@@ -1001,9 +1030,9 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
         else:
             pts = []
             if ch.building in by1 and ch.what != "added":
-                pts.append(building_volume_points(by1[ch.building], terrain1))
+                pts.append(building_volume_points(by1[ch.building], terrain1, seed))
             if ch.building in by2 and ch.what != "removed":
-                pts.append(building_volume_points(by2[ch.building], terrain2))
+                pts.append(building_volume_points(by2[ch.building], terrain2, seed))
             pts = np.concatenate(pts)
         v, f = _hull(pts)
         ch.hull = (v, f)
@@ -1014,7 +1043,7 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
         entries.append(e)
     manifest = {
         "name": name,
-        "origin": dict(ORIGIN),
+        "origin": dict(origin or ORIGIN),
         "frame": "enu",
         "t1": "t1.glb",
         "t2": "t2.glb",
@@ -1065,27 +1094,39 @@ def footprints_bundle(footprints: Path, out: Path, n_changes: int = 6, seed: int
     rng = np.random.default_rng(seed)
     lay, origin = layout_from_footprints(Path(footprints), rng)
     t2_buildings, changes = plan_changes(lay, n_changes, rng)
-    global ORIGIN
-    saved = ORIGIN
-    ORIGIN = origin
-    try:
-        return build_world(lay, t2_buildings, changes, Path(out), Path(footprints).stem, seed, texture_px,
-                           None if quiet else _progress())
-    finally:
-        ORIGIN = saved
+    return build_world(lay, t2_buildings, changes, Path(out), Path(footprints).stem, seed, texture_px,
+                       None if quiet else _progress(), origin=origin)
 
 
 DEMO_SEED = 3
+DEMO_VERSION = "1"  # bump when the generator changes, so cached demo bundles are rebuilt
 DEMO_DIR = Path(__file__).resolve().parents[2] / "out" / "scenes" / "demo"
 
 
 def demo_bundle(out: Path | None = None) -> Path:
     """The deterministic ~300 x 300 m demo bundle (5 changes: added, removed, raised,
-    extended, excavated), generated once into ``out/scenes/demo`` and cached."""
+    extended, excavated), generated once into ``out/scenes/demo`` and cached; returns
+    its folder. Safe when several processes ask at once (build aside, then rename)."""
+    import os
+    import shutil
+
     out = Path(out) if out is not None else DEMO_DIR
-    stamp = out / ".demo-v1"
-    if stamp.is_file() and (out / "scene.yaml").is_file():
+    stamp = out / ".demo"
+    want = json.dumps({"seed": DEMO_SEED, "size": 300.0, "changes": 5, "version": DEMO_VERSION})
+    if stamp.is_file() and stamp.read_text() == want and (out / "scene.yaml").is_file():
         return out
-    synth_bundle(out, size=300.0, n_changes=5, seed=DEMO_SEED, name="demo-300m")
-    stamp.write_text(json.dumps({"seed": DEMO_SEED, "size": 300.0, "changes": 5}))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}-build-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    synth_bundle(tmp, size=300.0, n_changes=5, seed=DEMO_SEED, name="demo-300m")
+    (tmp / ".demo").write_text(want)
+    if out.exists():
+        if (out / ".demo").is_file() and (out / ".demo").read_text() == want:  # another process won
+            shutil.rmtree(tmp, ignore_errors=True)
+            return out
+        shutil.rmtree(out, ignore_errors=True)
+    try:
+        os.replace(tmp, out)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out

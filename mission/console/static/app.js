@@ -233,9 +233,17 @@ function showResultFrame(f) {
 }
 
 // ---------------------------------------------------------------- live feed
+function showBus(ok) {
+  const b = $("bus-state");
+  b.hidden = false;
+  b.textContent = ok ? "bus connected" : "no controller on the bus";
+  b.className = "pill" + (ok ? "" : " off");
+}
+
 function applySnapshot(s) {
   S.mode = s.mode;
   if (s.mode === "result" && s.result) { drawResult(s.result); return; }
+  showBus(!!s.bus_connected);
   S.site = s.site; drawSite();
   S.flown = s.flown || []; drawFlown([S.flown]);
   S.planner = s.planner; drawPlanner();
@@ -261,6 +269,7 @@ function onMessage(msg) {
     case "image": setImage(d.kind, d.v, d.meta); break;
     case "event": addEvent(d); break;
     case "ack": showAck(d); break;
+    case "bus": showBus(d.connected); break;
   }
 }
 

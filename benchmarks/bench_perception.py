@@ -1,0 +1,188 @@
+"""Benchmark of perception (paper Sec. 5) on rehearsal cities with the realism profile.
+
+For every ground-truth change of a synthetic city, fly a small grid of views around it
+(120 m above the ground, nadir, 20 m apart), capture with ``mission.world.realism``
+(default profile: another sun, blur, noise, JPEG, reported pose off by ~1 m / 0.5 deg),
+run ``ChangePerception`` + ``TargetTracker`` and measure
+
+- per-frame mask precision / recall / F1 against ground truth: pixels whose label or
+  depth (> 1.5 m) differs between T1 and T2 renders at the true pose; water, sky,
+  vehicles and boats are 'don't care' (at the detection scale);
+- per-change hull volume IoU of the best-matching target against the ground-truth hull;
+- time per frame split into render, matching, geometry, extraction (detection +
+  extraction; the simulated capture itself is not counted).
+
+Usage: ``.venv/bin/python benchmarks/bench_perception.py [--size 300] [--seeds 3]
+[--profile default] [--width 1280 --height 960]``. Prints a table; the targets are
+mask F1 >= 0.7, hull IoU >= 0.7 added / >= 0.5 removed, <= 1.0 s per 1-MP frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from mission.config import SimulationConfig  # noqa: E402
+from mission.world.realism import SimulatedCamera, get_profile  # noqa: E402
+from perception.detect import dont_care_mask  # noqa: E402
+from perception.pipeline import ChangePerception, FrameInput  # noqa: E402
+from perception.render import Renderer  # noqa: E402
+from perception.track import TargetTracker, hull_iou  # noqa: E402
+from planning.config import CameraConfig  # noqa: E402
+from planning.scene import load_bundle  # noqa: E402
+from planning.view import rotation_from_heading_tilt  # noqa: E402
+
+
+def ground_truth_mask(r1, r2, pos, rot, camera, scale):
+    a = r1.render(camera, pos, rot, scale=scale, with_rgb=False)
+    b = r2.render(camera, pos, rot, scale=scale, with_rgb=False)
+    da = np.where(np.isfinite(a.depth), a.depth, 1e5)
+    db = np.where(np.isfinite(b.depth), b.depth, 1e5)
+    gt = (np.abs(da - db) > 1.5) | (a.label != b.label)
+    dont = dont_care_mask(a.label) | dont_care_mask(b.label)
+    return gt & ~dont, dont
+
+
+def views_around(centre: np.ndarray, ground_z: float, height: float, spacing: float, tilt: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A serpentine 3 x 2 grid of nadir views over ``centre``, optionally the four
+    oblique views at the middle row."""
+    out = []
+    for j, dy in enumerate((-0.75 * spacing, 0.75 * spacing)):
+        xs = (-spacing, 0.0, spacing) if j == 0 else (spacing, 0.0, -spacing)
+        for dx in xs:
+            p = np.array([centre[0] + dx, centre[1] + dy, ground_z + height])
+            out.append((p, rotation_from_heading_tilt(0.0, 0.0)[0]))
+    if tilt > 0:
+        for heading, off in ((0.0, (0, -1)), (90.0, (-1, 0)), (180.0, (0, 1)), (270.0, (1, 0))):
+            d = height * np.tan(np.radians(tilt))
+            p = np.array([centre[0] + off[0] * d, centre[1] + off[1] * d, ground_z + height])
+            out.append((p, rotation_from_heading_tilt(heading, tilt)[0]))
+    return out
+
+
+def run_city(bundle_dir: Path, camera: CameraConfig, profile: str, height: float, spacing: float, tilt: float,
+             console: Console) -> dict:
+    bundle = load_bundle(bundle_dir)
+    sim = SimulationConfig(realism_profile=profile)
+    cam_sim = SimulatedCamera(bundle.t2, camera, get_profile(profile), sim)
+    t0 = time.perf_counter()
+    cp = ChangePerception(bundle.t1, camera, None, t1_lighting=bundle.t1_lighting)
+    init_s = time.perf_counter() - t0
+    r1 = cp.renderer
+    r2 = Renderer(bundle.t2, "none")
+    scale = cp.scale
+    frames, changes = [], []
+    for ch in bundle.changes:
+        centre = ch.vertices.mean(axis=0)
+        gz = float(cp.ground.height(centre[None])[0])
+        tracker = TargetTracker(phi=0.3)
+        for pos, rot in views_around(centre, gz, height, spacing, tilt):
+            cap = cam_sim.capture(pos, rot)
+            res = cp.process(FrameInput(cap.index, cap.rgb, cap.reported_position, cap.reported_rotation, cap.timestamp))
+            tracker.update(res.clusters, pos)
+            gt, dont = ground_truth_mask(r1, r2, pos, rot, camera, scale)
+            import cv2
+
+            pred = cv2.resize(res.diff_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            geo = cv2.resize(res.geometry_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            app = cv2.resize(res.appearance_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+            rec = {"gt": int(gt.sum()), "area": gt.size}
+            for name, m in (("fused", pred), ("geometry", geo), ("appearance", app)):
+                m = m & ~dont
+                rec[name] = (int((m & gt).sum()), int(m.sum()))
+            rec["timings"] = res.timings
+            rec["pos_err"] = float(np.linalg.norm(res.refined_position - pos))
+            rec["rep_err"] = float(np.linalg.norm(cap.reported_position - pos))
+            rec["aligned"] = bool(res.stats.get("aligned"))
+            frames.append(rec)
+        targets = ([tracker.current] if tracker.current else []) + tracker.queue
+        truth = ch.vertices
+        ious = [hull_iou(t.points, truth) for t in targets]
+        best = int(np.argmax(ious)) if ious else -1
+        what = bundle.manifest["changes"][len(changes)].get("what", ch.kind)
+        changes.append({"id": ch.id, "kind": ch.kind, "what": what, "iou": ious[best] if ious else 0.0,
+                        "target_kind": targets[best].kind if ious else "-", "targets": len(targets),
+                        "gt_volume": ch.volume, "volume": targets[best].volume if ious else 0.0})
+        console.print(f"  {ch.id} {what:9s} IoU {changes[-1]['iou']:.2f}  targets {len(targets)}")
+    return {"frames": frames, "changes": changes, "init_s": init_s}
+
+
+def prf(tp, pred, gt):
+    p = tp / pred if pred else (1.0 if gt == 0 else 0.0)
+    r = tp / gt if gt else 1.0
+    f = 2 * p * r / (p + r) if p + r else 0.0
+    return p, r, f
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size", type=float, default=300.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[3])
+    ap.add_argument("--changes", type=int, default=5)
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=960)
+    ap.add_argument("--altitude", type=float, default=120.0)
+    ap.add_argument("--spacing", type=float, default=20.0)
+    ap.add_argument("--tilt", type=float, default=0.0, help="add four oblique views at this tilt (0 = none)")
+    ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench")
+    args = ap.parse_args()
+    console = Console()
+    camera = CameraConfig(width=args.width, height=args.height)
+    from mission.world.synth import synth_bundle
+
+    all_frames, all_changes = [], []
+    for seed in args.seeds:
+        d = args.cache / f"city{int(args.size)}-s{seed}-c{args.changes}"
+        if not (d / "scene.yaml").is_file():
+            console.print(f"generating {d} ...")
+            synth_bundle(d, size=args.size, n_changes=args.changes, seed=seed, quiet=True)
+        console.print(f"[bold]{d.name}[/] profile {args.profile}, {args.width}x{args.height}")
+        out = run_city(d, camera, args.profile, args.altitude, args.spacing, args.tilt, console)
+        all_frames += out["frames"]
+        all_changes += out["changes"]
+
+    t = Table(title="per-frame masks (frames with ground-truth change)")
+    for c in ("cue", "precision", "recall", "F1 mean", "F1 pooled"):
+        t.add_column(c)
+    with_gt = [f for f in all_frames if f["gt"] > 0.002 * f["area"]]
+    for cue in ("fused", "geometry", "appearance"):
+        f1s = [prf(f[cue][0], f[cue][1], f["gt"])[2] for f in with_gt]
+        tp = sum(f[cue][0] for f in all_frames)
+        pr = sum(f[cue][1] for f in all_frames)
+        g = sum(f["gt"] for f in all_frames)
+        p, r, f1 = prf(tp, pr, g)
+        t.add_row(cue, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-", f"{f1:.2f}")
+    console.print(t)
+    t = Table(title="per-change hull volume IoU")
+    for c in ("change", "kind", "what", "IoU", "target kind", "targets", "GT m3", "hull m3"):
+        t.add_column(c)
+    for c in all_changes:
+        t.add_row(c["id"], c["kind"], c["what"], f"{c['iou']:.2f}", c["target_kind"], str(c["targets"]),
+                  f"{c['gt_volume']:.0f}", f"{c['volume']:.0f}")
+    console.print(t)
+    for kind in ("added", "removed", "modified"):
+        v = [c["iou"] for c in all_changes if c["kind"] == kind]
+        if v:
+            console.print(f"mean IoU {kind}: {np.mean(v):.2f} over {len(v)}")
+    keys = ("render", "matching", "geometry", "extraction", "total")
+    tm = {k: np.mean([f["timings"].get(k, 0.0) for f in all_frames]) for k in keys}
+    console.print("time per frame (s): " + ", ".join(f"{k} {tm[k]:.3f}" for k in keys)
+                  + f"  (max total {max(f['timings']['total'] for f in all_frames):.2f}, {len(all_frames)} frames)")
+    al = [f for f in all_frames if f["aligned"]]
+    console.print(f"pose: aligned {len(al)}/{len(all_frames)}; position error reported {np.median([f['rep_err'] for f in all_frames]):.2f} m"
+                  f" -> refined {np.median([f['pos_err'] for f in al]) if al else float('nan'):.2f} m (median)")
+
+
+if __name__ == "__main__":
+    main()

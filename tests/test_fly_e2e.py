@@ -1,0 +1,249 @@
+"""``revisit fly`` end to end on loopback: sitl-lite (real MAVLink over UDP) + the camera
+node (sim back end, Zenoh) + the controller, on a tiny textured scene with a 320 px camera
+and the emulator at x30. Every flight ends landed and disarmed with its result folder
+complete; the faults (lost frame, rejected and partial uploads, a 10 % lossy link, a
+link drop, low battery, an operator abort, a ground-station kill + --resume) each end in
+a safe state with nothing lost and only verified missions flown."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_fly_e2e_support import (accepted_missions, count_kind, harness, records, summary, tiny_config, tiny_scene,
+                                  when)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fly")
+    return tiny_scene(d / "scene"), tiny_config(d / "cfg.yaml")
+
+
+def _opts(**kw):
+    from mission.controller import FlyOptions
+
+    return FlyOptions(**kw)
+
+
+def check_result_folder(out: Path, sim) -> dict:
+    """Contract files, a frame set per view, the log's uploads all verified and flown."""
+    from mission.journal import validate_summary
+
+    s = summary(out)
+    validate_summary(s)
+    for name in ("log.jsonl", "path.geojson", "changes.geojson", "feasibility.txt", "feasibility.png",
+                 "config.resolved.yaml", "planner_state.json"):
+        assert (out / name).is_file(), name
+    frames = records(out, "frame")
+    assert len({r["view_id"] for r in frames}) == s["views_flown"] == len(frames)
+    for r in frames:
+        meta = json.loads((out / r["meta"]).read_text())
+        assert (out / r["image"]).is_file() and (out / r["mask"]).is_file() and (out / r["t1_render"]).is_file()
+        pose = meta["pose_at_exposure"]
+        assert len(pose["position_enu"]) == 3 and np.asarray(pose["rotation_cam2world"]).shape == (3, 3)
+        assert "stats" in meta and meta["seq"] == r["seq"] and meta["view_id"] == r["view_id"]
+        assert np.linalg.norm(np.asarray(meta["planned_position"]) - np.asarray(pose["position_enu"])) < 6.0
+    ups = records(out, "upload")
+    assert accepted_missions(sim) == len(ups)        # the vehicle only ever held missions the controller verified
+    st = sim.state()
+    assert st.landed and not st.armed and np.hypot(st.north_m, st.east_m) < 1.5
+    path = json.loads((out / "path.geojson").read_text())
+    assert sum(f["properties"]["n_points"] for f in path["features"]) > 10
+    return s
+
+
+async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
+    """The same planner / perception wiring as ``revisit rehearse``: the same stops in the
+    same order, the same changes, waypoints replaced in flight."""
+    from mission.controller import fly_async
+    from mission.rehearsal import run_rehearsal
+
+    scene, cfg_path = tiny
+    n = 6
+    async with harness(scene, cfg_path) as h:
+        out = tmp_path / "flight"
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=n), quiet=True)
+        check_result_folder(out, h.sim)
+        assert h.sim.state().captures == n          # the autopilot's own trigger fired once per stop
+    assert s["stops_flown"] == n and s["uploads"]["in_flight"] >= 1
+    flown = [(r["planned"]["stop"], r["planned"]["mode"]) for r in records(out, "view")]
+    ups = records(out, "upload")
+    assert sum(1 for u in ups if u["in_flight"]) == s["uploads"]["in_flight"]
+    # every capture happened at the planned stop, with the vehicle holding there
+    for c in records(out, "capture"):
+        stop = next(r for r in records(out, "view") if r["stop"] == c["stop"])
+        assert np.linalg.norm(np.asarray(c["pose_enu"]) - np.asarray(stop["position_enu"])) < 1.2
+    reh = run_rehearsal(scene, cfg_path, tmp_path / "rehearsal", max_stops=n, quiet=True, report=False)
+    planned = [(r["planned"]["stop"], r["planned"]["mode"]) for r in records(tmp_path / "rehearsal", "view")]
+    assert flown == planned
+    assert len(s["changes"]) == len(reh["changes"])
+    assert s["views_flown"] == reh["views_flown"]
+
+
+async def test_lost_frame_rejected_partial_uploads_and_a_lossy_link(tiny, tmp_path):
+    from mission.controller import fly_async
+
+    scene, cfg_path = tiny
+    out = tmp_path / "faults"
+    async with harness(scene, cfg_path) as h:
+        lossy = {}
+
+        async def faults():
+            await when(lambda: count_kind(out, "view") >= 1)
+            h.node.drop_next(1)                      # the next capture request is lost
+            h.sim.reject_uploads(2)                  # the next two uploads: MISSION_ACK DENIED
+            await when(lambda: count_kind(out, "upload_failed") >= 2)
+            h.sim.reject_uploads(1, result=1, after_items=2)   # then one fails half way
+            await when(lambda: h.sim.state().uploads_rejected >= 3)
+            h.sim.set_loss(0.10)                     # 10 % of MAVLink messages lost, both ways
+            lossy["from"] = count_kind(out, "upload")
+            await when(lambda: count_kind(out, "view") >= 5, 90)
+            lossy["to"] = count_kind(out, "upload")
+            h.sim.set_loss(0.0)
+
+        task = asyncio.create_task(faults())
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=6), quiet=True)
+        await asyncio.wait_for(task, 5)
+        check_result_folder(out, h.sim)
+        assert h.sim.state().uploads_rejected == 3
+    fails = records(out, "upload_failed")
+    assert [f["reason"] for f in fails] == ["rejected", "rejected"]   # the partial one was retried inside the adapter
+    assert lossy["to"] - lossy["from"] >= 2                           # in-flight uploads over the lossy link
+    retried = [c for c in records(out, "capture") if c["attempt"] > 0]
+    assert retried and retried[0]["received"] == retried[0]["requested"]
+    assert s["views_skipped"] == 0 and s["stops_flown"] == 6
+    assert not records(out, "upload_abandoned")
+
+
+async def test_link_drop_mid_mission_keeps_state_and_continues(tiny, tmp_path):
+    from mission.controller import fly_async
+
+    scene, cfg_path = tiny
+    out = tmp_path / "link"
+    async with harness(scene, cfg_path) as h:
+        async def drop():
+            await when(lambda: count_kind(out, "view") >= 2)
+            h.sim.drop_link(5.0)
+
+        task = asyncio.create_task(drop())
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=5), quiet=True)
+        await task
+        check_result_folder(out, h.sim)
+    kinds = [r["kind"] for r in records(out)]
+    assert "link_lost" in kinds and "link_regained" in kinds
+    assert kinds.index("link_lost") < kinds.index("link_regained")
+    assert s["stops_flown"] == 5 and s["views_skipped"] == 0
+
+
+async def test_low_battery_finishes_the_view_and_returns(tiny, tmp_path):
+    from mission.controller import fly_async
+
+    scene, cfg_path = tiny
+    out = tmp_path / "battery"
+    async with harness(scene, cfg_path) as h:
+        async def drain():
+            await when(lambda: count_kind(out, "view") >= 2)
+            h.sim.set_battery(27.0)                 # reserve 25 % + the way home > 27 %
+
+        task = asyncio.create_task(drain())
+        s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
+        await task
+        check_result_folder(out, h.sim)
+    kinds = [r["kind"] for r in records(out)]
+    assert "battery_return" in kinds and "rtl" in kinds and "landed" in kinds
+    assert s["end_reason"].startswith("battery")
+    assert 3 <= s["stops_flown"] <= 4               # the view under way was finished, then home
+
+
+async def test_operator_pause_resume_and_abort_over_zenoh(tiny, tmp_path):
+    from mission.bus import Bus, joining_config
+    from mission.controller import fly_async
+
+    scene, cfg_path = tiny
+    out = tmp_path / "operator"
+    async with harness(scene, cfg_path) as h:
+        acks = []
+
+        async def console():
+            await when(lambda: count_kind(out, "view") >= 1)
+            with Bus(h.node_bus.config.model_copy(update={"listen": [], "connect": h.node_bus.config.listen})) as b:
+                await b.wait_connected(5)
+                _, ack = await b.command("pause", timeout=5)
+                acks.append(ack)
+                await when(lambda: h.sim.state().mode == "HOLD", 10)
+                held = h.sim.state()
+                await asyncio.sleep(0.3)
+                assert np.hypot(h.sim.state().north_m - held.north_m, h.sim.state().east_m - held.east_m) < 1.0
+                _, ack = await b.command("resume", timeout=5)
+                acks.append(ack)
+                await when(lambda: count_kind(out, "view") >= 3, 30)
+                _, ack = await b.command("abort", timeout=5)
+                acks.append(ack)
+
+        task = asyncio.create_task(console())
+        s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
+        await task
+        check_result_folder(out, h.sim)
+    assert [a.accepted for a in acks] == [True, True, True] and acks[0].state == "paused"
+    assert s["end_reason"].startswith("operator abort")
+    assert [r["command"] for r in records(out, "command")] == ["pause", "resume", "abort"]
+
+
+async def test_ground_station_kill_then_resume_restores_the_planner(tiny, tmp_path):
+    """``revisit fly`` in its own process, killed (SIGKILL) mid-flight; the vehicle holds at
+    its stop; ``revisit fly --resume`` restores planner, tracker and counters from the log
+    and flies on from the journalled decision."""
+    from mission.controller import FlyOptions, MissionController
+    from mission.config import load_config
+    from planning.scene import load_bundle
+
+    scene, cfg_path = tiny
+    out = tmp_path / "killed"
+    async with harness(scene, cfg_path) as h:
+        cfg_file = h.write_config(tmp_path / "flight.yaml")
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        proc = subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(scene), "--config", str(cfg_file),
+                                 "--out", str(out), "--yes"], cwd=str(ROOT), env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            await when(lambda: count_kind(out, "planner_state") >= 3 or proc.poll() is not None, 120)
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.stderr.close()
+        before = records(out)
+        last_state = [r for r in before if r["kind"] == "planner_state"][-1]
+        views_before = [r for r in before if r["kind"] == "view"]
+        await asyncio.sleep(0.5)
+        st = h.sim.state()
+        assert st.armed and not st.landed and st.mode == "MISSION"     # hovering on the plan, not lost
+        cfg = load_config(out / "config.resolved.yaml")
+        ctl = MissionController(cfg, load_bundle(scene, with_t2=False), scene, out, resume=True, yes=True,
+                                options=FlyOptions(max_stops=len(views_before) + 3), quiet=True)
+        s = await ctl.run()
+        check_result_folder(out, h.sim)
+    after = records(out)
+    res = next(r for r in after if r["kind"] == "resume")
+    assert res["visited"] == len(last_state["planner"]["visited"]) and res["decision"] == last_state["decision"]
+    views_after = [r for r in after if r["kind"] == "view"][len(views_before):]
+    assert views_after and views_after[0]["stop"] == last_state["decision"]["stop"]
+    stops = [r["stop"] for r in after if r["kind"] == "view"]
+    assert len(stops) == len(set(stops))            # nothing flown twice, nothing forgotten
+    assert s["stops_flown"] == len(views_before) + 3 == len(stops)
+    ids = [r["view_id"] for r in after if r["kind"] == "frame"]
+    assert len(ids) == len(set(ids))
+    assert any(r["kind"] == "perception_warmed" and r["frames"] > 0 for r in after)

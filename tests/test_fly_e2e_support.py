@@ -1,0 +1,112 @@
+"""Loopback harness of the end-to-end flight tests: sitl-lite (real MAVLink over UDP
+127.0.0.1), the camera node (sim back end, its own Zenoh session listening on a loopback
+TCP port) and ``revisit fly``'s controller (MAVSDK + a Zenoh session that connects)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+import yaml
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tiny_scene(root: Path) -> Path:
+    from rehearsal_scenes import write_textured_bundle
+
+    if (root / "scene.yaml").is_file():
+        return root
+    return write_textured_bundle(root, [(0, 0, 24, 24, 30)], [(0, 0, 24, 24, 30), (40, 30, 30, 24, 25)], size=160.0,
+                                 changes=[("c01", "added", (40, 30, 30, 24, 25))])
+
+
+def tiny_config(path: Path, width: int = 320, safe_height: float = 80.0, spacing: float = 6.0,
+                home=(0.0, -60.0, 0.0)) -> Path:
+    from rehearsal_scenes import small_config
+
+    small_config(path, width=width)
+    c = yaml.safe_load(path.read_text())
+    c["planning"].update(safe_height_m=safe_height, sample_spacing_m=spacing)
+    c["vehicle"]["home_enu"] = list(home)
+    c["bus"].update(capture_timeout_s=2.0, capture_retries=2)
+    path.write_text(yaml.safe_dump(c, sort_keys=False))
+    return path
+
+
+class Harness:
+    """Emulator + camera node; ``cfg`` is the controller's configuration (URL, bus)."""
+
+    def __init__(self, scene: Path, config: Path, speedup: float = 30.0) -> None:
+        from mission.bus import Bus, free_tcp_port, loopback_config
+        from mission.camera_node import CameraNode, SimBackend
+        from mission.config import load_config
+        from mission.sitl.emulator import sitl_from_config
+
+        base = load_config(config)
+        self.scene = Path(scene)
+        self.port, self.bus_port = free_udp_port(), free_tcp_port()
+        self.cfg = base.model_copy(update={
+            "vehicle": base.vehicle.model_copy(update={"connection_url": f"udpin://127.0.0.1:{self.port}"}),
+            "bus": loopback_config(self.bus_port, listen=False, base=base.bus)})
+        self.sim = sitl_from_config(self.cfg, scene=self.scene, port=self.port, speedup=speedup).start()
+        self.node_bus = Bus(loopback_config(self.bus_port, listen=True, base=base.bus))
+        self.node = CameraNode(self.node_bus, SimBackend(self.scene, self.cfg), self.cfg.camera).start()
+
+    def write_config(self, path: Path) -> Path:
+        path.write_text(yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))
+        return path
+
+    def close(self) -> None:
+        self.node.close()
+        self.node_bus.close()
+        self.sim.stop()
+
+
+@asynccontextmanager
+async def harness(scene: Path, config: Path, speedup: float = 30.0):
+    h = Harness(scene, config, speedup)
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+def records(out: Path, kind: str | None = None) -> list[dict]:
+    from mission.journal import replay
+
+    return [r for r in replay(out) if kind is None or r["kind"] == kind]
+
+
+def count_kind(out: Path, kind: str) -> int:
+    p = Path(out) / "log.jsonl"
+    if not p.is_file():
+        return 0
+    needle = f'"kind":"{kind}"'.encode()
+    return sum(1 for line in p.read_bytes().split(b"\n") if needle in line)
+
+
+async def when(predicate, timeout: float = 60.0, period: float = 0.05) -> None:
+    """Wait (asynchronously) until ``predicate()``."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while not predicate():
+        if loop.time() > end:
+            raise TimeoutError("condition not met")
+        await asyncio.sleep(period)
+
+
+def accepted_missions(sim) -> int:
+    """Missions (type 0) the emulator committed, from its event log."""
+    return sum(1 for e in sim.events if "upload accepted: type 0" in e)
+
+
+def summary(out: Path) -> dict:
+    return json.loads((Path(out) / "summary.json").read_text())

@@ -1,0 +1,166 @@
+"""Online planner (Algorithms 1-2) on a tiny T1 with a synthetic target (a box hull)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from planning.config import CameraConfig, PlanningConfig, RigConfig
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from conftest import write_box_bundle
+    from planning.prior_path import plan_prior_path
+    from planning.scene import load_bundle
+
+    root = write_box_bundle(tmp_path_factory.mktemp("online") / "b", [(0, 0, 20, 20, 30), (50, 40, 20, 15, 40)], size=240.0)
+    bundle = load_bundle(root)
+    cfg = PlanningConfig(sample_spacing_m=4.0)
+    cam = CameraConfig(width=320, height=240)
+    out = {}
+    for kind in ("five", "gimbal"):
+        rig = RigConfig(kind=kind)
+        out[kind] = (plan_prior_path(bundle.t1, cfg, cam, rig), rig)
+    return bundle, cfg, cam, out
+
+
+def _box_target(center=(-50.0, 50.0), size=(22.0, 22.0, 25.0), tid=1):
+    import trimesh
+
+    from planning.online import TargetArrays
+
+    b = trimesh.creation.box(size)
+    b.apply_translation((center[0], center[1], size[2] / 2))
+    return TargetArrays(points=b.vertices, hull_vertices=b.vertices, id=tid)
+
+
+def _planner(world, kind="gimbal", **opt):
+    from planning.online import OnlineOptions, OnlinePlanner
+
+    bundle, cfg, cam, paths = world
+    path, rig = paths[kind]
+    return OnlinePlanner(path, bundle.t1.raycasting_scene(), cfg, cam, rig, OnlineOptions(**opt))
+
+
+def _fly(planner, target, detect_after=1, limit=400):
+    """Mission loop: the target is 'detected' after ``detect_after`` stops and handed to
+    the planner until it reports it done."""
+    flown, events = [], []
+    done = False
+    while len(flown) < limit:
+        v = planner.next_view()
+        events += planner.pop_events()
+        if v is None:
+            break
+        flown.append(v)
+        hand = target if (len(flown) >= detect_after and not done) else None
+        ev = planner.observe(v, hand)
+        events += ev
+        if ev:
+            done = True
+            planner.set_target(None)
+    return flown, events
+
+
+def test_prior_only_flies_tour_and_sees_every_sample(world):
+    p = _planner(world, bridge_spacing_m=None)
+    flown, events = _fly(p, None, detect_after=10**9)
+    assert not events
+    assert all(v.mode == "prior" for v in flown)
+    stops = [v.stop for v in flown]
+    assert stops == sorted(stops)  # tour order, some erased (they saw nothing new)
+    assert len(set(stops)) == len(stops)
+    assert p.prior_seen_fraction == 1.0
+
+
+def test_explores_target_until_all_samples_seen_then_final_tsp(world):
+    p = _planner(world, "gimbal", bridge_spacing_m=None)
+    target = _box_target()
+    flown, events = _fly(p, target, detect_after=2)
+    assert len(events) == 1 and events[0].reason == "all_seen" and events[0].seen_fraction == 1.0
+    modes = [v.mode for v in flown]
+    first_explore = modes.index("explore")
+    last_explore = len(modes) - 1 - modes[::-1].index("explore")
+    assert first_explore == 2
+    assert all(m == "explore" for m in modes[first_explore:last_explore + 1])
+    assert all(m == "final" for m in modes[last_explore + 1:])  # resumed prior views, re-toured
+    assert any(v.source == "realtime" for v in flown if v.mode == "explore")
+    assert p.prior_seen_fraction == 1.0
+    assert p.explored[0]["seen_fraction"] == 1.0
+
+
+def test_eq10_filter_gain_and_k_nearest_rule(world):
+    from planning.changeability import realtime_gain  # noqa: F401  (same reading of Eqs. 8-9)
+
+    p = _planner(world, "gimbal", bridge_spacing_m=None, prior_gain_pool=10**6, prior_gain_stride=1, require_unseen=False)
+    target = _box_target()
+    v = p.next_view()
+    p.observe(v, target)
+    t = p.target
+    cand, gains = p._top_k_candidates()
+    assert len(cand) == p.cfg.top_k
+    # Eq. 10: every candidate sees a target sample
+    assert all(t.cols[s].nnz > 0 for s in cand)
+    # the gains are Eqs. 8-9 summed over S_rt u S_prior
+    for s, g in zip(cand, gains):
+        idx = t.cols[s].indices
+        cnt = t.cols[s].data
+        gt = float(np.dot(cnt, p.cfg.omega - p.cfg.gamma * t.n[idx]))
+        p._prior_rows([int(s)])
+        pi, pc = p.stop_rows[int(s)]
+        gp = float(np.dot(pc, p.cfg.omega * p.q_prior[pi] - p.cfg.gamma * p.n_prior[pi]))
+        assert g == pytest.approx(gt + gp, rel=1e-6, abs=1e-6)
+    # top K: no Eq.-10 candidate outside it has a larger gain (checked on target term bound)
+    assert np.all(np.diff(gains) <= 1e-9)
+    nxt = p.next_view()
+    d = [np.linalg.norm(p.stop_pos[s] - v.position) for s in cand]
+    assert nxt.stop == int(cand[int(np.argmin(d))])  # the one nearest the current view
+
+
+def test_five_rig_stop_captures_five_views(world):
+    p = _planner(world, "five", bridge_spacing_m=None)
+    flown, events = _fly(p, _box_target(), detect_after=1)
+    assert events and events[0].seen_fraction == 1.0
+    assert all(v.n_views == 5 for v in flown)
+
+
+def test_bridges_give_overlapping_pairs(world):
+    p = _planner(world, "five", bridge_spacing_m=40.0)
+    flown, _ = _fly(p, None, detect_after=10**9)
+    pos = np.array([v.position for v in flown])
+    legs = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    assert legs.max() <= 40.0 + 1e-6
+    assert sum(v.mode == "bridge" for v in flown) > 0
+    assert all(v.n_views == 1 for v in flown if v.mode == "bridge")
+
+
+def test_state_round_trip_mid_exploration(world):
+    from planning.online import OnlinePlanner
+
+    bundle, cfg, cam, paths = world
+    path, rig = paths["gimbal"]
+    p = _planner(world, "gimbal", bridge_spacing_m=None)
+    target = _box_target(size=(40.0, 30.0, 25.0))
+    for _ in range(2):
+        v = p.next_view()
+        p.observe(v, target)
+    assert p.target is not None and v.mode == "explore"
+    state = json.loads(json.dumps(p.to_dict()))
+    q = OnlinePlanner.from_dict(state, path, bundle.t1.raycasting_scene(), cfg, cam, rig, p.opt)
+    assert q.visited == p.visited and q.pending == p.pending
+    assert np.array_equal(q.n_prior, p.n_prior)
+    assert np.array_equal(q.target.n, p.target.n)
+    a, b = p.next_view(), q.next_view()
+    assert a.stop == b.stop and np.allclose(a.position, b.position)
+    with pytest.raises(ValueError, match="different prior path"):
+        OnlinePlanner.from_dict({**state, "n_prior_stops": 999}, path, bundle.t1.raycasting_scene(), cfg, cam, rig)
+
+
+def test_bad_target_is_a_clear_error():
+    from planning.online import TargetArrays
+
+    with pytest.raises(ValueError, match="at least 4"):
+        TargetArrays(points=np.zeros((2, 3)), hull_vertices=np.zeros((2, 3)))

@@ -1,0 +1,136 @@
+"""Perception on tiny scenes: an added box is found where it is, a removed box's hull
+overlaps its old volume, an unchanged scene yields no change cluster, bad frames raise
+FrameError and leave the state untouched."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.pipeline import ChangePerception, FrameError, FrameInput, decode_jpeg
+from perception.render import Renderer, Sun
+from perception.track import TargetTracker, hull_iou
+from planning.config import CameraConfig
+from planning.view import rotation_from_heading_tilt
+from perception_scenes import box_corners, box_mesh
+
+CAM = CameraConfig(width=320, height=240)
+KEPT = (0.0, 0.0, 20.0, 20.0, 30.0)
+REMOVED = (30.0, -25.0, 16.0, 12.0, 20.0)
+ADDED = (-30.0, 25.0, 18.0, 14.0, 25.0)
+PARAMS = {"detect_scale": 1.0, "max_features": 3000}
+
+
+def _views(n_rows: int = 2) -> list[np.ndarray]:
+    ys = (-15.0, 15.0)[:n_rows]
+    return [np.array([x, y, 70.0]) for y in ys for x in (-30.0, -15.0, 0.0, 15.0, 30.0)]
+
+
+def fly(t1, t2, views, seed: int = 0):
+    """Capture T2 along ``views`` (nadir), report noisy poses, run perception + tracking."""
+    rng = np.random.default_rng(seed)
+    world = Renderer(t2, "none", Sun(azimuth_deg=200, elevation_deg=40, shadows=True))
+    cp = ChangePerception(t1, CAM, PARAMS)
+    tracker = TargetTracker(phi=0.3)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    results = []
+    for i, p in enumerate(views):
+        rgb = world.render(CAM, p, R).rgb
+        dR = cv2.Rodrigues(rng.normal(0, np.radians(0.5), 3).reshape(3, 1))[0]
+        res = cp.process(FrameInput(i, rgb, p + rng.normal(0, 1.0, 3), dR @ R, float(i)))
+        tracker.update(res.clusters, p)
+        results.append((p, res))
+    return cp, tracker, results
+
+
+@pytest.fixture(scope="module")
+def changed_flight():
+    t1 = box_mesh([KEPT, REMOVED], size=120, jitter=0.2)
+    t2 = box_mesh([KEPT, ADDED], size=120, seed=3)
+    return fly(t1, t2, _views(2))
+
+
+def _targets(tracker):
+    return ([tracker.current] if tracker.current is not None else []) + tracker.queue + tracker.done
+
+
+def test_added_box_is_found_where_it_is(changed_flight):
+    _, tracker, _ = changed_flight
+    truth = box_corners(*ADDED)
+    best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth))
+    assert best.kind == "added"
+    assert np.linalg.norm(best.centroid[:2] - np.array(ADDED[:2])) < 5.0
+    assert hull_iou(best.points, truth) > 0.45
+
+
+def test_removed_box_hull_overlaps_the_old_volume(changed_flight):
+    _, tracker, _ = changed_flight
+    truth = box_corners(*REMOVED)
+    best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth))
+    assert best.kind == "removed"
+    assert hull_iou(best.points, truth) > 0.5
+
+
+def test_kept_box_is_not_a_target(changed_flight):
+    _, tracker, _ = changed_flight
+    kept = box_corners(*KEPT)
+    assert all(hull_iou(t.points, kept) < 0.05 for t in _targets(tracker))
+    assert len(_targets(tracker)) == 2
+
+
+def test_geometry_refines_the_pose_and_masks_the_changes(changed_flight):
+    _, _, results = changed_flight
+    aligned = [r for _, r in results if r.stats.get("aligned")]
+    assert len(aligned) >= len(results) - 2
+    assert all(r.stats["fitness"] > 0.85 for r in aligned)
+    err = [np.linalg.norm(r.refined_position - p) for p, r in results if r.stats.get("aligned")]
+    assert np.median(err) < 1.5
+    # the frame looking straight at the added box masks it, and the masks stay small
+    p, last = results[5]
+    assert last.diff_mask.shape == (CAM.height, CAM.width) and last.diff_mask.dtype == bool
+    assert max(r.diff_mask.mean() for _, r in results) < 0.3
+
+
+def test_unchanged_scene_gives_no_change_cluster():
+    t1 = box_mesh([KEPT, REMOVED], size=120, jitter=0.2)
+    t2 = box_mesh([KEPT, REMOVED], size=120, seed=3)
+    _, tracker, results = fly(t1, t2, _views(1), seed=1)
+    assert all(not r.clusters for _, r in results)
+    assert tracker.current is None and not tracker.queue
+    assert all(r.diff_mask.mean() < 0.02 for _, r in results)
+
+
+def _good_frame(view_id=0):
+    t2 = box_mesh([KEPT], size=120, seed=3)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    p = np.array([0.0, 0.0, 70.0])
+    rgb = Renderer(t2, "none").render(CAM, p, R).rgb
+    return FrameInput(view_id, rgb, p, R, 0.0)
+
+
+def test_bad_frames_raise_frame_error_and_keep_the_state():
+    t1 = box_mesh([KEPT], size=120, jitter=0.2)
+    cp = ChangePerception(t1, CAM, PARAMS)
+    good = _good_frame()
+    cp.process(good)
+    n = len(cp.frames)
+    ok, buf = cv2.imencode(".jpg", good.rgb)
+    jpeg = buf.tobytes()
+    assert decode_jpeg(jpeg).shape == good.rgb.shape
+    with pytest.raises(FrameError, match="truncated|decode"):
+        FrameInput.from_jpeg(1, jpeg[: len(jpeg) // 2], good.position, good.rotation)
+    with pytest.raises(FrameError, match="decode"):
+        FrameInput.from_jpeg(1, b"\xff\xd8 not a jpeg at all" * 10, good.position, good.rotation)
+    with pytest.raises(FrameError, match="camera is 320x240"):
+        cp.process(FrameInput(2, cv2.resize(good.rgb, (160, 120)), good.position, good.rotation))
+    with pytest.raises(FrameError, match="outside the scene"):
+        cp.process(FrameInput(3, good.rgb, np.array([5000.0, 0.0, 70.0]), good.rotation))
+    with pytest.raises(FrameError, match="rotation"):
+        cp.process(FrameInput(4, good.rgb, good.position, 2.0 * good.rotation))
+    with pytest.raises(FrameError, match="position"):
+        cp.process(FrameInput(5, good.rgb, np.array([np.nan, 0.0, 70.0]), good.rotation))
+    assert len(cp.frames) == n
+    # the flight goes on
+    res = cp.process(FrameInput(6, good.rgb, good.position + np.array([12.0, 0.0, 0.0]), good.rotation))
+    assert res.view_id == 6 and len(cp.frames) == n + 1

@@ -1,0 +1,102 @@
+"""Two-view geometry, scaled point-to-plane alignment, ray-range comparison, the
+appearance cue, on small synthetic inputs (points projected into known cameras)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from perception.detect import appearance_mask
+from perception.features import Features
+from perception.geometry import (Pose, Similarity, align_to_mesh, ray_range_compare, relative_pose,
+                                 triangulate)
+from perception.render import Renderer
+from planning.config import CameraConfig
+from planning.view import intrinsics_matrix, rotation_from_heading_tilt
+from perception_scenes import box_mesh
+
+CAM = CameraConfig(width=640, height=480)
+K = intrinsics_matrix(CAM)
+
+
+def _visible_points(mesh, pose: Pose, stride=8):
+    r = Renderer(mesh, "baked").render(CAM, pose.position, pose.rotation, with_rgb=False)
+    v, u = np.mgrid[0:CAM.height:stride, 0:CAM.width:stride]
+    z = r.depth[v, u]
+    ok = np.isfinite(z)
+    xc = np.stack([(u[ok] - K[0, 2]) / K[0, 0] * z[ok], (v[ok] - K[1, 2]) / K[1, 1] * z[ok], z[ok]], 1)
+    return xc @ pose.rotation.T + pose.position
+
+
+def _px(points, pose: Pose):
+    pc = pose.world2cam(points)
+    return (pc[:, :2] / pc[:, 2:3]) * [K[0, 0], K[1, 1]] + K[:2, 2]
+
+
+def test_relative_pose_and_triangulation_recover_the_structure():
+    mesh = box_mesh([(0, 0, 20, 20, 30)], size=120)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-8.0, 0, 70]), R), Pose(np.array([8.0, 2, 70]), R)
+    X = _visible_points(mesh, a)
+    x1, x2 = _px(X, a), _px(X, b)
+    inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    X, x1, x2 = X[inside], x1[inside], x2[inside]
+    rng = np.random.default_rng(0)
+    x1n, x2n = x1 + rng.normal(0, 0.3, x1.shape), x2 + rng.normal(0, 0.3, x2.shape)
+    Rr, t, inl = relative_pose(x1n, x2n, K)
+    R_true = b.rotation.T @ a.rotation
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(Rr @ R_true.T)[0])) < 0.1
+    t_true = b.rotation.T @ (a.position - b.position)
+    assert np.degrees(np.arccos(t @ t_true / np.linalg.norm(t_true))) < 1.0
+    Xl, ok = triangulate(x1n, x2n, K, Rr, t)
+    assert ok.mean() > 0.9
+    base = np.linalg.norm(b.position - a.position)
+    Xw = base * Xl[ok] @ a.rotation.T + a.position
+    assert np.median(np.linalg.norm(Xw - X[ok], axis=1)) < 0.5
+
+
+def test_scaled_alignment_fixes_scale_shift_and_tilt_with_a_gnss_prior():
+    mesh = box_mesh([(0, 0, 20, 20, 30), (-30, 25, 16, 12, 20)], size=120)
+    scene = mesh.raycasting_scene()
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-8.0, 0, 70]), R), Pose(np.array([8.0, 0, 70]), R)
+    X = _visible_points(mesh, a)
+    base = 16.0
+    local = (X - a.position) @ a.rotation / base
+    centres = np.stack([np.zeros(3), (b.position - a.position) @ a.rotation / base])
+    dR = cv2.Rodrigues(np.radians([0.6, -0.5, 0.3]).reshape(3, 1))[0]
+    init = Similarity(base * 1.06, dR @ a.rotation, a.position + [0.8, -0.9, 1.2])
+    gnss = np.stack([a.position, b.position]) + np.random.default_rng(1).normal(0, 0.5, (2, 3))
+    S, st = align_to_mesh(scene, local, centres, gnss, init)
+    assert st["fitness"] > 0.95
+    assert abs(S.s / base - 1) < 0.01
+    assert np.linalg.norm(S.apply(centres[:1])[0] - a.position) < 0.8
+    # without alignment the initial guess misses by metres
+    q = init.apply(local)
+    d, _ = ray_range_compare(scene, q, init.t, mesh.face_labels)
+    assert np.median(np.abs(d)) > 2.0
+
+
+def test_ray_range_compare_signs_added_and_removed():
+    t1 = box_mesh([(20, 0, 10, 10, 20)], size=120)
+    scene = t1.raycasting_scene()
+    centre = np.array([0.0, 0.0, 80.0])
+    added = np.array([[-20.0, 0.0, 15.0]])   # T2 roof over T1 ground
+    removed = np.array([[20.0, 0.0, 0.0]])   # T2 ground under the old T1 roof
+    same = np.array([[-20.0, 10.0, 0.0]])
+    d, dont = ray_range_compare(scene, np.concatenate([added, removed, same]), centre, t1.face_labels)
+    assert d[0] > 10 and d[1] < -10 and abs(d[2]) < 0.1
+    assert not dont.any()
+
+
+def test_appearance_mask_flags_cells_whose_features_find_no_match():
+    rng = np.random.default_rng(0)
+    kp = rng.uniform([0, 0], [320, 240], (2000, 2))
+    t2 = Features(kp, np.zeros((2000, 128), np.float32), (240, 320))
+    t1 = Features(kp + rng.normal(0, 1.0, kp.shape), np.zeros((2000, 128), np.float32), (240, 320))
+    changed = (kp[:, 0] < 96) & (kp[:, 1] < 96)
+    idx = np.flatnonzero(~changed)
+    matches = np.stack([idx, idx], 1)
+    m = appearance_mask(t2, t1, matches, (120, 160), 0.5, cell_px=32)
+    assert m[:40, :40].mean() > 0.9  # the unmatched corner
+    assert m[60:, 60:].mean() == 0.0

@@ -1,0 +1,72 @@
+"""Algorithm 1's target tracking: the IoU rule (phi = 0.3), association, queue, done."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.extract import ChangeCluster
+from perception.track import TargetTracker, convex_hull, hull_iou
+
+
+def box_points(lo, hi, n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(lo, hi, (n, 3))
+
+
+def test_hull_iou_of_boxes():
+    a = box_points([0, 0, 0], [10, 10, 10])
+    assert hull_iou(a, a) == pytest.approx(1.0)
+    half = box_points([5, 0, 0], [15, 10, 10], seed=1)
+    assert 0.25 < hull_iou(a, half) < 0.40  # exact value 1/3 for the two boxes
+    far = box_points([50, 0, 0], [60, 10, 10])
+    assert hull_iou(a, far) == 0.0
+
+
+def test_convex_hull_faces_point_outward():
+    pts = box_points([0, 0, 0], [4, 6, 8])
+    V, F, vol = convex_hull(pts)
+    tri = V[F]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.all(np.einsum("ij,ij->i", n, tri.mean(1) - V.mean(0)) > 0)
+    assert 150 < vol <= 192
+
+
+def test_partial_view_is_merged_and_fresh_view_replaces():
+    tr = TargetTracker(phi=0.3)
+    west = ChangeCluster(box_points([0, 0, 0], [10, 20, 15]), "added")
+    t = tr.update([west], np.zeros(3))
+    assert t is not None and t.kind == "added"
+    # the east half of the same building, touching the west half: IoU 0 < phi, associated -> union
+    east = ChangeCluster(box_points([10.5, 0, 0], [20, 20, 15], seed=2), "added")
+    t = tr.update([east], np.zeros(3))
+    assert t.points[:, 0].min() < 1 and t.points[:, 0].max() > 19
+    assert "union" in t.history[-1]
+    # a full, overlapping reconstruction (IoU >= phi) replaces the target
+    full = ChangeCluster(box_points([0, 0, 0], [20, 20, 16], seed=3), "added")
+    t = tr.update([full], np.zeros(3))
+    assert "replace" in t.history[-1] and t.points[:, 2].max() > 15.5
+    assert len(tr.queue) == 0 and t.id == 1
+
+
+def test_disjoint_far_cluster_is_queued_not_merged():
+    tr = TargetTracker(phi=0.3)
+    near = ChangeCluster(box_points([0, 0, 0], [10, 10, 10]), "added")
+    far = ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=1), "removed")
+    t = tr.update([far, near], np.array([0.0, 0.0, 100.0]))
+    assert np.linalg.norm(t.centroid[:2] - [5, 5]) < 1  # the nearest becomes current
+    assert len(tr.queue) == 1 and tr.queue[0].kind == "removed"
+    assert t.points[:, 0].max() < 11  # not merged with the far one
+    # explored: the queued area becomes current, the first is done
+    tr.finish_current()
+    assert tr.current is not None and tr.current.kind == "removed" and len(tr.done) == 1
+    # seeing the explored area again does not bring it back
+    t = tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=5), "added")], np.zeros(3))
+    assert t.kind == "removed" and not tr.queue
+    tr.finish_current()
+    assert tr.current is None and len(tr.done) == 2
+
+
+def test_bad_phi_is_rejected():
+    with pytest.raises(ValueError, match="phi"):
+        TargetTracker(phi=1.5)
