@@ -133,7 +133,8 @@ def main() -> None:
         ("baseline T2 sun (unoptimised)", lambda p, R: baseline_render(r2, cam, p, R)),
     ):
         CPU.clear()
-        ts = [_time(lambda: fn(p, R), args.repeats) for p, R in poses]
+        reps = 1 if label.startswith("baseline") else args.repeats
+        ts = [_time(lambda: fn(p, R), reps) for p, R in poses]
         rows.append((label, float(np.mean(ts))))
         print(f"  {label:32s} {np.mean(ts):6.3f} s/frame wall, {np.mean(CPU):6.3f} s CPU  "
               f"(nadir {ts[0]:.3f}, oblique {np.mean(ts[1:]):.3f})")

@@ -139,11 +139,12 @@ def sitl_lite(
     scene: Optional[Path] = typer.Option(None, "--scene", help="scene bundle (home position)"),
     port: int = typer.Option(14540, "--port", help="UDP port the ground station listens on"),
     speedup: float = typer.Option(1.0, "--speedup", help="simulated-time speed-up"),
+    extra_port: list[int] = typer.Option([], "--extra-port", help="also send MAVLink to this UDP port (e.g. a camera node)"),
 ) -> None:
     """A MAVLink autopilot emulator for tests and rehearsal (not a flight controller)."""
     from mission.sitl.emulator import run_sitl_lite
 
-    _run(run_sitl_lite, config, scene=scene, port=port, speedup=speedup)
+    _run(run_sitl_lite, config, scene=scene, port=port, speedup=speedup, extra_ports=tuple(extra_port))
 
 
 @app.command()

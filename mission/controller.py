@@ -408,8 +408,9 @@ class MissionController:
                 return pickle.load(fh), 0.0
         t0 = time.perf_counter()
         with self.console.status(f"planning the prior path on {self.bundle.name} ..."):
+            # views stay inside the geofence: the padding is limited to its margin
             path = await self._core(lambda: plan_prior_path(self.bundle.t1, P, cam, rig, home=self.home,
-                                                            pad_limit=self.cfg.vehicle.geofence_margin_m + 200.0))
+                                                            pad_limit=self.cfg.vehicle.geofence_margin_m))
         dt = time.perf_counter() - t0
         from mission.journal import atomic_write_bytes
 
@@ -504,6 +505,8 @@ class MissionController:
             raise RevisitError(f"cannot open the Zenoh bus: {exc}") from None
         self.bus.on_command(self._on_command)
         self._install_sigint()
+        if not await self.bus.wait_connected(5.0):
+            self.record("bus_alone", publish=False, note="no camera node or console on the bus yet")
         try:
             self.status_set("connecting")
             url = self.cfg.vehicle.connection_url
@@ -590,6 +593,19 @@ class MissionController:
         pre.append(_check("battery", s.battery_pct > cfg.vehicle.battery_reserve_pct,
                           f"{s.battery_pct:.0f}% (reserve {cfg.vehicle.battery_reserve_pct:.0f}%)"))
         rep.checks[:0] = pre
+        # energy: the first segment (what the vehicle will hold) must be flyable with the way
+        # home and the reserve; the whole path is an estimate (battery swaps + --resume)
+        first = np.array([nxt.position] + [st.position for st in self._continuation(nxt.stop)])
+        seg_rep = check_route(self.env, first, start=start, battery_pct=s.battery_pct, captures=len(first),
+                              start_is_airborne=s.in_air)
+        whole = rep.needed_pct - self.env.reserve_pct
+        usable = max(1e-6, 100.0 - self.env.reserve_pct)
+        rep.checks = [c for c in rep.checks if not c.name.startswith("battery for")] + [
+            seg_rep.checks[-1],
+            _check("whole prior path energy (info)", True,
+                   f"about {whole:.0f}% of a battery: {max(0, math.ceil(whole / usable) - 1)} battery swap(s) "
+                   "(land, swap, revisit fly --resume)")]
+        rep.needed_pct = seg_rep.needed_pct
         (self.out / "feasibility.txt").write_text(rep.text() + "\n")
         await self._core(rep.write_png, self.out / "feasibility.png")
         self.record("preflight", **rep.to_record(), report="feasibility.txt", png="feasibility.png")

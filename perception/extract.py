@@ -89,12 +89,13 @@ class GroundModel:
 
 
 class BuildingObjects:
-    """T1 buildings as separate objects: building-labelled faces grouped by proximity
-    (DBSCAN over face corners and centroids, ``eps`` metres). A change cluster touching
-    one (``contact_m``) is completed with it: a raised or extended building's change
-    volume is the whole building, a removed one's the whole old building."""
+    """T1 buildings as separate objects (``Mesh.face_object`` of building-labelled faces;
+    a bundle whose buildings are one object gives no completion). A change cluster that
+    touches an object with enough of its points (``contact_m``, ``min_fraction``) is
+    completed with it: the change volume of a raised, extended or removed building is
+    the whole building."""
 
-    def __init__(self, mesh, eps: float = 2.0, max_points: int = 400_000):
+    def __init__(self, mesh, max_objects_fraction: float = 0.2):
         from scipy.spatial import cKDTree
 
         from planning.config import LABEL_ID
@@ -106,17 +107,21 @@ class BuildingObjects:
         if not len(sel):
             return
         tri = mesh.vertices[mesh.faces[sel]]
+        obj = mesh.face_object[sel].astype(np.int64)
         pts = np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1)])
-        key = np.floor(pts / 0.5).astype(np.int64)
+        grp = np.concatenate([np.repeat(obj, 3), obj])
+        key = np.concatenate([np.floor(pts / 0.5).astype(np.int64), grp[:, None]], axis=1)
         _, first = np.unique(key, axis=0, return_index=True)
-        pts = pts[np.sort(first)]
-        if len(pts) > max_points:
-            pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
-        lab = _dbscan(pts, eps, 1)
-        self.points, self.group = pts[lab >= 0], lab[lab >= 0]
+        first = np.sort(first)
+        pts, grp = pts[first], grp[first]
+        # one object holding most building faces is a merged mesh, not a building
+        _, counts = np.unique(grp, return_counts=True)
+        if counts.max() > max(1, max_objects_fraction * len(grp)) and len(counts) < 3:
+            return
+        self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
-    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.03) -> list[int]:
+    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.08) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch."""
         if self.tree is None or not len(cluster):
             return []

@@ -107,6 +107,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
     w = omega * q
     f = np.where(cover > 0, w / np.maximum(cover, 1.0), 0.0)
     g0 = np.bincount(col, weights=data * f[indices], minlength=u)
+    wd = data * w[indices]  # a_ij * omega * q_i, aligned with the column entries
     heap = list(zip(g0.tolist(), range(u)))
     heapq.heapify(heap)
     state = np.zeros(u, np.int8)  # 0 active, 1 removed, 2 kept for good
@@ -121,12 +122,12 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
             state[j] = 1
             continue
         idx = indices[lo:hi]
-        aj = data[lo:hi]
         cj = cover[idx]
-        g_now = float((aj * w[idx] / cj).sum())  # not np.dot: threaded BLAS stalls on busy cores
+        g_now = float((wd[lo:hi] / cj).sum())  # not np.dot: threaded BLAS stalls on busy cores
         if g_now > g_stored + 1e-12 * max(1.0, abs(g_stored)):
             heapq.heappush(heap, (g_now, j))
             continue
+        aj = data[lo:hi]
         if (cj <= aj).any():
             state[j] = 2
             reverts += 1

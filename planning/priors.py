@@ -10,7 +10,7 @@ Per label (``planning.config.PriorsConfig``, overridable in the config file):
 
 Building height (``building_heights``): the height of a building above the local ground.
 A building is a connected group of building-labelled faces of one source object
-(``Mesh.face_object``; vertices merged by position so split-vertex exports still connect).
+(``Mesh.face_object``; vertices merged by position at 1 cm so split-vertex exports still connect).
 Its height is ``top z - ground z`` where ground z is the terrain surface straight below the
 group's xy centroid (a vertical ray cast against the terrain faces), or, where no terrain lies
 below, the lowest z of the group itself.
@@ -55,7 +55,7 @@ def label_priors(labels: np.ndarray, building_height: np.ndarray | None, cfg: Pr
 
 def building_groups(mesh: Mesh) -> np.ndarray:
     """``(F,)`` building id per face (-1 for non-building faces): connected components of the
-    building faces of each object, vertices merged by position (1 mm)."""
+    building faces of each object, vertices merged by position (1 cm)."""
     is_b = mesh.face_labels == LABEL_ID["building"]
     out = np.full(mesh.n_faces, -1, np.int64)
     if not is_b.any():
@@ -63,9 +63,13 @@ def building_groups(mesh: Mesh) -> np.ndarray:
     fb = np.flatnonzero(is_b)
     tri = mesh.faces[fb]
     # merge coincident vertices, and keep objects apart by pairing the vertex key with the object
-    key = np.round(mesh.vertices[tri.reshape(-1)] * 1000.0).astype(np.int64)
-    obj = np.repeat(mesh.face_object[fb], 3)[:, None].astype(np.int64)
-    _, vid = np.unique(np.concatenate([key, obj], axis=1), axis=0, return_inverse=True)
+    # position key at 1 cm: 21 bits per axis (21 km), packed in one int64
+    q = np.round((mesh.vertices[tri.reshape(-1)] - mesh.vertices.min(axis=0)) * 100.0).astype(np.int64)
+    q &= (1 << 21) - 1
+    key = q[:, 0] | (q[:, 1] << 21) | (q[:, 2] << 42)
+    _, pos_id = np.unique(key, return_inverse=True)
+    obj = np.repeat(mesh.face_object[fb], 3).astype(np.int64)
+    _, vid = np.unique(pos_id.reshape(-1) * (int(obj.max()) + 1) + obj, return_inverse=True)
     vid = vid.reshape(-1)
     nf, nv = len(fb), int(vid.max()) + 1
     rows = np.repeat(np.arange(nf), 3)

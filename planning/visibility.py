@@ -288,10 +288,19 @@ def expand_slots(mask: sparse.spmatrix, table: np.ndarray, views: np.ndarray) ->
     slot_of[table[valid]] = np.nonzero(valid)[1]
     if len(views) and (views.max() >= len(pos_of) or (pos_of[views] < 0).any()):
         raise ValueError("a view index is not in the position table")
-    m = sparse.csc_matrix(mask)[:, pos_of[views]]
-    col = np.repeat(np.arange(len(views)), np.diff(m.indptr))
-    hit = ((m.data.astype(np.uint64) >> slot_of[views][col].astype(np.uint64)) & np.uint64(1)).astype(bool)
-    return sparse.csr_matrix((np.ones(int(hit.sum()), bool), (m.indices[hit], col[hit])), shape=(mask.shape[0], len(views)))
+    m = sparse.csc_matrix(mask)
+    cols = pos_of[views]
+    rows_out, cols_out = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    for k in np.unique(slot_of[views]) if len(views) else []:
+        sel = np.flatnonzero(slot_of[views] == k)  # the requested views in slot k
+        sub = m[:, cols[sel]]
+        hit = (sub.data >> sub.data.dtype.type(k)) & 1
+        col = np.repeat(sel, np.diff(sub.indptr))
+        keep = hit.astype(bool)
+        rows_out.append(sub.indices[keep].astype(np.int64))
+        cols_out.append(col[keep])
+    r, c = np.concatenate(rows_out), np.concatenate(cols_out)
+    return sparse.csr_matrix((np.ones(len(r), bool), (r, c)), shape=(mask.shape[0], len(views)))
 
 
 def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Tiny textured scene bundles for the online-planner / rehearsal tests: a ground square
-with multi-scale texture (features 1-10 m, so SIFT finds matches at 120 m), textured box
+with the perception tests' non-repeating noise texture (features of metres), textured box
 buildings, a T2 world with boxes added / removed, and ground-truth hulls."""
 
 from __future__ import annotations
@@ -7,19 +7,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-
-def _noise_texture(n: int, seed: int, tint: tuple[float, float, float]) -> np.ndarray:
-    from scipy.ndimage import gaussian_filter
-
-    rng = np.random.default_rng(seed)
-    img = np.zeros((n, n))
-    for sigma, amp in ((1.0, 0.35), (3.0, 0.6), (8.0, 0.8), (20.0, 0.6)):
-        layer = gaussian_filter(rng.standard_normal((n, n)), sigma, mode="wrap")
-        img += amp * layer / (layer.std() + 1e-9)
-    img = (img - img.min()) / (np.ptp(img) + 1e-9)
-    rgb = np.stack([img * t for t in tint], axis=-1)
-    return (np.clip(0.15 + 0.8 * rgb, 0, 1) * 255).astype(np.uint8)
 
 
 def write_textured_bundle(root: Path, t1_boxes: list, t2_boxes: list, size: float = 240.0, name: str = "tiny-town",
@@ -30,21 +17,26 @@ def write_textured_bundle(root: Path, t1_boxes: list, t2_boxes: list, size: floa
     from PIL import Image
 
     root.mkdir(parents=True, exist_ok=True)
-    ground_tex = Image.fromarray(_noise_texture(256, 3, (0.9, 0.85, 0.7)))
-    roof_tex = Image.fromarray(_noise_texture(128, 5, (0.8, 0.6, 0.55)))
+    from perception_scenes import _texture
+
+    ground_tex = Image.fromarray(_texture(3))
+    roof_tex = Image.fromarray(_texture(10))
+
+    def planar_uv(v):  # one non-repeating texture over the square; walls mix in the height
+        return np.stack([(v[:, 0] + 0.37 * v[:, 2]) / size + 0.5, (v[:, 1] + 0.61 * v[:, 2]) / size + 0.5], axis=1)
 
     def build(boxes):
         scene = trimesh.Scene()
         g = trimesh.creation.box((size, size, 1.0))
         g.apply_translation((0, 0, -0.5))
-        g.visual = trimesh.visual.TextureVisuals(uv=g.vertices[:, :2] / 40.0, material=trimesh.visual.material.PBRMaterial(
+        g.visual = trimesh.visual.TextureVisuals(uv=planar_uv(g.vertices), material=trimesh.visual.material.PBRMaterial(
             name="terrain_ground", baseColorTexture=ground_tex))
         scene.add_geometry(g, node_name="terrain_ground", geom_name="terrain_ground")
         for i, (cx, cy, sx, sy, h) in enumerate(boxes):
             b = trimesh.creation.box((sx, sy, h))
             b.apply_translation((cx, cy, h / 2.0))
-            uv = np.where(np.abs(b.vertices[:, 2:3] - h / 2) > 1e-6, b.vertices[:, :2], b.vertices[:, [0, 2]] + b.vertices[:, [1]]) / 12.0
-            b.visual = trimesh.visual.TextureVisuals(uv=uv, material=trimesh.visual.material.PBRMaterial(
+            b = b.subdivide()  # unshared-enough vertices for the planar map
+            b.visual = trimesh.visual.TextureVisuals(uv=planar_uv(b.vertices), material=trimesh.visual.material.PBRMaterial(
                 name=f"building_{i:02d}", baseColorTexture=roof_tex))
             scene.add_geometry(b, node_name=f"building_{i:02d}", geom_name=f"building_{i:02d}")
         return scene
@@ -52,7 +44,7 @@ def write_textured_bundle(root: Path, t1_boxes: list, t2_boxes: list, size: floa
     build(t1_boxes).export(root / "t1.glb")
     build(t2_boxes).export(root / "t2.glb")
     manifest = {"name": name, "origin": {"lat": 60.1699, "lon": 24.9384, "alt": 12.0}, "frame": "enu",
-                "t1": "t1.glb", "t2": "t2.glb", "t1_lighting": "baked", "t2_lighting": "baked", "labels": {"from": "names"}}
+                "t1": "t1.glb", "t2": "t2.glb", "t1_lighting": "baked", "t2_lighting": "none", "labels": {"from": "names"}}
     if changes:
         (root / "changes").mkdir(exist_ok=True)
         manifest["changes"] = []

@@ -167,7 +167,6 @@ async def test_low_battery_finishes_the_view_and_returns(tiny, tmp_path):
 
 
 async def test_operator_pause_resume_and_abort_over_zenoh(tiny, tmp_path):
-    from mission.bus import Bus, joining_config
     from mission.controller import fly_async
 
     scene, cfg_path = tiny
@@ -177,7 +176,7 @@ async def test_operator_pause_resume_and_abort_over_zenoh(tiny, tmp_path):
 
         async def console():
             await when(lambda: count_kind(out, "view") >= 1)
-            with Bus(h.node_bus.config.model_copy(update={"listen": [], "connect": h.node_bus.config.listen})) as b:
+            with h.console_bus() as b:
                 await b.wait_connected(5)
                 _, ack = await b.command("pause", timeout=5)
                 acks.append(ack)

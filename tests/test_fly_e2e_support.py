@@ -1,6 +1,7 @@
 """Loopback harness of the end-to-end flight tests: sitl-lite (real MAVLink over UDP
-127.0.0.1), the camera node (sim back end, its own Zenoh session listening on a loopback
-TCP port) and ``revisit fly``'s controller (MAVSDK + a Zenoh session that connects)."""
+127.0.0.1), the camera node (sim back end, its own Zenoh session connecting to the ground
+station) and ``revisit fly``'s controller (MAVSDK + a Zenoh session listening on a
+loopback TCP port, as ``field_configs/rehearsal.yaml`` has it)."""
 
 from __future__ import annotations
 
@@ -55,10 +56,16 @@ class Harness:
         self.port, self.bus_port = free_udp_port(), free_tcp_port()
         self.cfg = base.model_copy(update={
             "vehicle": base.vehicle.model_copy(update={"connection_url": f"udpin://127.0.0.1:{self.port}"}),
-            "bus": loopback_config(self.bus_port, listen=False, base=base.bus)})
+            "bus": loopback_config(self.bus_port, listen=True, base=base.bus)})
         self.sim = sitl_from_config(self.cfg, scene=self.scene, port=self.port, speedup=speedup).start()
-        self.node_bus = Bus(loopback_config(self.bus_port, listen=True, base=base.bus))
+        self.node_bus = Bus(loopback_config(self.bus_port, listen=False, base=base.bus))
         self.node = CameraNode(self.node_bus, SimBackend(self.scene, self.cfg), self.cfg.camera).start()
+
+    def console_bus(self):
+        """A console's session: joins the controller's listener."""
+        from mission.bus import Bus, joining_config
+
+        return Bus(joining_config(self.cfg.bus))
 
     def write_config(self, path: Path) -> Path:
         path.write_text(yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))

@@ -92,3 +92,13 @@ def test_tour_visits_every_stop_once():
     assert closed_tour(np.zeros((0, 3)), home).length == 0.0
     with pytest.raises(ValueError, match=r"\(M, 3\)"):
         closed_tour(np.zeros((3, 2)), home)
+
+
+def test_default_home_is_open_ground(box_bundle):
+    from planning.prior_path import default_home
+
+    m = load_bundle(box_bundle).t1  # a 20 x 20 m building stands on the scene centre
+    home = default_home(m)
+    assert abs(home[2]) < 1e-3
+    assert max(abs(home[0]), abs(home[1])) > 10.0 - 1e-6  # outside the building's footprint
+    assert np.hypot(home[0], home[1]) < 20.0  # but next to the centre

@@ -136,4 +136,5 @@ def test_naive_per_pixel_difference_flags_unchanged_pixels(bundle):
         g2 = cap.rgb.astype(float).mean(axis=2)
         flagged = np.abs(g1 - g2) > 20.0  # the naive detector: |grey difference| > 8 %
         shares.append(flagged[unchanged].mean())
+    print("naive-difference share of unchanged pixels flagged:", [round(float(s), 3) for s in shares])
     assert min(shares) > 0.3, shares
