@@ -29,6 +29,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VPY) benchmarks/bench_prior.py
+	$(VPY) benchmarks/bench_render.py
+	$(VPY) benchmarks/bench_perception.py
+	$(VPY) benchmarks/bench_rehearsal.py --quick
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

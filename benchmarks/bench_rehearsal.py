@@ -170,6 +170,13 @@ def main() -> None:
         b = load_bundle(sd)
         con.print(f"[bold]{b.name}[/]: oracle planner ...")
         rows.append(oracle_run(b, cfg, opt))
+        if sd == scenes[0]:  # what the perception-overlap choice costs, and the paper-exact variants
+            import dataclasses
+
+            for label, change in (("oracle, no bridges", {"bridge_spacing_m": None}),
+                                  ("oracle, nearest", {"prior_order": "nearest"}),
+                                  ("oracle, min-unseen 50", {"min_unseen_samples": 50})):
+                rows.append(oracle_run(b, cfg, dataclasses.replace(opt, **change), label))
         rows += planned_baselines(b, cfg)
     if not args.quick:
         for method in ("revisit", "rd2", "rd3"):

@@ -59,7 +59,7 @@ class DetectionParams:
     cluster_eps_m: float = 3.0
     min_cluster_points: int = 30
     min_change_volume_m3: float = 150.0
-    merge_distance_m: float = 4.0
+    merge_distance_m: float = 2.0
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
     voxel_m: float = 1.0

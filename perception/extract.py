@@ -121,7 +121,7 @@ class BuildingObjects:
         self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
-    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.08) -> list[int]:
+    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.03) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch."""
         if self.tree is None or not len(cluster):
             return []

@@ -129,7 +129,7 @@ def _thin(points: np.ndarray, voxel: float = 0.5, max_points: int = 60_000) -> n
 class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
-    def __init__(self, phi: float = 0.3, gap_m: float = 4.0):
+    def __init__(self, phi: float = 0.3, gap_m: float = 2.0):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         self.phi = float(phi)
