@@ -107,13 +107,14 @@ def run_city(bundle_dir: Path, camera: CameraConfig, profile: str, height: float
             frames.append(rec)
         targets = ([tracker.current] if tracker.current else []) + tracker.queue
         truth = ch.vertices
+        false = sum(1 for t in targets if max(hull_iou(t.points, c.vertices) for c in bundle.changes) < 0.1)
         ious = [hull_iou(t.points, truth) for t in targets]
         best = int(np.argmax(ious)) if ious else -1
         what = bundle.manifest["changes"][len(changes)].get("what", ch.kind)
         changes.append({"id": ch.id, "kind": ch.kind, "what": what, "iou": ious[best] if ious else 0.0,
-                        "target_kind": targets[best].kind if ious else "-", "targets": len(targets),
+                        "target_kind": targets[best].kind if ious else "-", "targets": len(targets), "false": false,
                         "gt_volume": ch.volume, "volume": targets[best].volume if ious else 0.0})
-        console.print(f"  {ch.id} {what:9s} IoU {changes[-1]['iou']:.2f}  targets {len(targets)}")
+        console.print(f"  {ch.id} {what:9s} IoU {changes[-1]['iou']:.2f}  targets {len(targets)} (false {false})")
     return {"frames": frames, "changes": changes, "init_s": init_s}
 
 
@@ -165,10 +166,10 @@ def main() -> None:
         t.add_row(cue, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-", f"{f1:.2f}")
     console.print(t)
     t = Table(title="per-change hull volume IoU")
-    for c in ("change", "kind", "what", "IoU", "target kind", "targets", "GT m3", "hull m3"):
+    for c in ("change", "kind", "what", "IoU", "target kind", "targets", "false", "GT m3", "hull m3"):
         t.add_column(c)
     for c in all_changes:
-        t.add_row(c["id"], c["kind"], c["what"], f"{c['iou']:.2f}", c["target_kind"], str(c["targets"]),
+        t.add_row(c["id"], c["kind"], c["what"], f"{c['iou']:.2f}", c["target_kind"], str(c["targets"]), str(c["false"]),
                   f"{c['gt_volume']:.0f}", f"{c['volume']:.0f}")
     console.print(t)
     for kind in ("added", "removed", "modified"):
@@ -179,6 +180,9 @@ def main() -> None:
     tm = {k: np.mean([f["timings"].get(k, 0.0) for f in all_frames]) for k in keys}
     console.print("time per frame (s): " + ", ".join(f"{k} {tm[k]:.3f}" for k in keys)
                   + f"  (max total {max(f['timings']['total'] for f in all_frames):.2f}, {len(all_frames)} frames)")
+    import os
+
+    console.print(f"load average during the run (1/5/15 min): {', '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     al = [f for f in all_frames if f["aligned"]]
     console.print(f"pose: aligned {len(al)}/{len(all_frames)}; position error reported {np.median([f['rep_err'] for f in all_frames]):.2f} m"
                   f" -> refined {np.median([f['pos_err'] for f in al]) if al else float('nan'):.2f} m (median)")

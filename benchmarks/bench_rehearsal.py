@@ -45,20 +45,47 @@ def city_bundle() -> Path:
     return out
 
 
+def cached_prior_path(bundle, cfg, home):
+    """The prior path (and its planning time), cached under out/bench/cache per scene and
+    planning / camera / rig configuration."""
+    import hashlib
+    import json
+    import pickle
+
+    from planning.prior_path import plan_prior_path
+
+    key = json.dumps([bundle.name, str(bundle.root), cfg.planning.model_dump(mode="json"), cfg.camera.model_dump(mode="json"),
+                      cfg.rig.model_dump(mode="json"), cfg.vehicle.geofence_margin_m, list(map(float, home))], sort_keys=True)
+    path = ROOT / "out" / "bench" / "cache" / f"prior-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pkl"
+    if path.is_file():
+        return pickle.loads(path.read_bytes())
+    t0 = time.perf_counter()
+    prior = plan_prior_path(bundle.t1, cfg.planning, cfg.camera, cfg.rig, home=home, pad_limit=cfg.vehicle.geofence_margin_m)
+    dt = time.perf_counter() - t0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps((prior, dt)))
+    return prior, dt
+
+
 def oracle_run(bundle, cfg, options=None, label="oracle") -> dict:
     """Fly the online planner with ground truth revealed by visibility (ideal perception)."""
     from mission.kinematics import KinematicVehicle
     from planning.online import OnlinePlanner, TargetArrays
-    from planning.prior_path import default_home, plan_prior_path
+    from planning.prior_path import default_home
     from planning.sample import sample_hull
     from planning.visibility import VisibilityParams, visibility_pairs
     from planning.view import ViewSet
 
     P, cam, rig = cfg.planning, cfg.camera, cfg.rig
     home = default_home(bundle.t1)
-    t0 = time.perf_counter()
-    path = plan_prior_path(bundle.t1, P, cam, rig, home=home)
-    prior_time = time.perf_counter() - t0
+    path, prior_time = cached_prior_path(bundle, cfg, home)
+    import dataclasses
+
+    from planning.online import OnlineOptions
+
+    options = options or OnlineOptions()
+    if options.pad_limit_m is None:
+        options = dataclasses.replace(options, pad_limit_m=cfg.vehicle.geofence_margin_m)
     planner = OnlinePlanner(path, bundle.t1.raycasting_scene(), P, cam, rig, options, start=home)
     params = VisibilityParams.from_config(P)
     gts = [c for c in bundle.changes]
@@ -125,11 +152,11 @@ def planned_baselines(bundle, cfg) -> list[dict]:
     return rows
 
 
-def rehearsal_row(scene: Path, method: str, out: Path, config: Path | None) -> dict:
+def rehearsal_row(scene: Path, method: str, out: Path, config: Path | None, options=None) -> dict:
     from mission.evaluate import evaluate_result
     from mission.rehearsal import run_rehearsal
 
-    s = run_rehearsal(scene, config, out, method=method, quiet=True)
+    s = run_rehearsal(scene, config, out, method=method, quiet=True, options=options)
     ev = evaluate_result(out, scene)
     return {"scene": s["scene"], "method": method, "detected": ev.detected, "gt": ev.n_gt, "iou": ev.mean_iou,
             "views": s["views_flown"], "path_m": s["path_length_m"], "time_s": s["flight_time_s"],
@@ -143,6 +170,8 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=None, help="field config (default: rehearsal.yaml)")
     ap.add_argument("--no-city", action="store_true", help="skip the 0.8 km^2 city")
     ap.add_argument("--min-unseen", type=int, default=None, help="OnlineOptions.min_unseen_samples (default: the planner's)")
+    ap.add_argument("--rehearsal-scene", type=Path, default=None, help="scene of the rehearsal rows (default: the demo)")
+    ap.add_argument("--methods", default="revisit,rd2,rd3", help="rehearsal rows to fly (comma separated)")
     ap.add_argument("--bridge", type=float, default=None, help="OnlineOptions.bridge_spacing_m (<= 0: off)")
     args = ap.parse_args()
 
@@ -179,9 +208,14 @@ def main() -> None:
                 rows.append(oracle_run(b, cfg, dataclasses.replace(opt, **change), label))
         rows += planned_baselines(b, cfg)
     if not args.quick:
-        for method in ("revisit", "rd2", "rd3"):
-            con.print(f"[bold]rehearsal[/] {method} on the demo scene (real perception) ...")
-            rows.append(rehearsal_row(scenes[0], method, ROOT / "out" / "bench" / method, args.config))
+        rscene = args.rehearsal_scene or scenes[0]
+        if args.rehearsal_scene is not None:
+            b = load_bundle(rscene)
+            rows += planned_baselines(b, cfg)
+            scenes.append(rscene)
+        for method in args.methods.split(","):
+            con.print(f"[bold]rehearsal[/] {method} on {rscene} (real perception) ...")
+            rows.append(rehearsal_row(Path(rscene), method, ROOT / "out" / "bench" / method, args.config, opt))
 
     t = Table(title="bench_rehearsal")
     for c in ("scene", "method", "detected/GT", "mean IoU", "views", "path m", "flight s", "prior plan s", "NBV step ms"):
@@ -200,7 +234,9 @@ def main() -> None:
     for sd in scenes:
         b = load_bundle(sd)
         by = {r["method"]: r for r in rows if r["scene"] == b.name}
-        main_row = by.get("revisit", by["oracle"])
+        if "revisit" not in by and "oracle" not in by:
+            continue
+        main_row = by.get("revisit", by.get("oracle"))
         rd2, rd3 = by["rd2 (plan)"], by["rd3 (plan)"]
         con.print(f"[bold]{b.name}[/] ({main_row['method']}): views / RD-eps/3 = {main_row['views'] / rd3['views']:.2f} "
                   f"(target <= 0.5); path / RD-eps/2 = {main_row['path_m'] / rd2['path_m']:.2f} (target <= 1.0); "

@@ -64,6 +64,9 @@ class FlyOptions:
     """Controller choices (docs/controller.md)."""
 
     lookahead_stops: int = 3              #: stops of the prior path after the next one in a segment
+    pipeline: bool = False                #: release a stop before the decision (fly on towards the
+    #: segment's next stop while perception runs; saves the decision time, but flies towards a
+    #: stop the planner may not pick)
     arrival_tolerance_m: float = 1.0      #: capture when this close to the stop
     yaw_tolerance_deg: float = 3.0
     connect_timeout_s: float = 20.0
@@ -227,13 +230,20 @@ class MissionController:
         from planning.online import PlannedView
 
         p = self.planner
-        pv = PlannedView(s, p.stop_pos[s], p.stop_rot[s], p.stop_ori[s], p.stop_src[s], "prior")
+        pv = PlannedView(s, p.stop_pos[s], p.stop_rot[s], p.stop_ori[s], p.stop_src[s], str(p.stop_src[s]))
         return self._seg_stop(pv)
 
     def _continuation(self, after: int) -> list[SegmentStop]:
-        """The prior path ahead (the planner's pending prior stops, in order)."""
+        """The plan ahead of stop ``after``: the bridge captures and the goal of the leg
+        the planner is on, then its pending prior stops, in order (the prior path)."""
         p = self.planner
-        out = [s for s in p.pending if s not in p.visited_set and s not in p.erased and s != after]
+        leg = list(getattr(p, "_leg", []) or [])
+        goal = getattr(p, "_leg_goal", None)
+        ids = leg + ([goal] if goal is not None else []) + list(p.pending)
+        out: list[int] = []
+        for s in ids:
+            if s != after and s not in p.visited_set and s not in p.erased and s not in out:
+                out.append(int(s))
         return [self._prior_seg_stop(s) for s in out[: self.opt.lookahead_stops]]
 
     # ------------------------------------------------------------------ vehicle helpers
@@ -305,31 +315,38 @@ class MissionController:
 
     # ------------------------------------------------------------------ background tasks
     async def _telemetry_task(self) -> None:
-        from mission.bus import Telemetry
-
         period = 1.0 / self.opt.telemetry_hz
         last_track = None
         while True:
             await asyncio.sleep(period)
-            s = self.vehicle.state()
-            if not s.has_position:
-                continue
-            p = self.enu_of_state(s)
-            if s.in_air and (last_track is None or np.linalg.norm(p - last_track) > 0.5):
-                self.fs.track.append([round(float(c), 3) for c in p])
-                last_track = p
-            self._check_autopilot_mode(s)
-            if self.bus is not None:
-                try:
-                    fix = {0: "no_gps", 1: "no_fix", 2: "2d", 3: "3d", 4: "dgps", 5: "rtk_float", 6: "rtk_fixed"}.get(s.gps_fix)
-                    self.bus.publish_telemetry(Telemetry(state=self.status, armed=s.armed, in_air=s.in_air,
-                                                         flight_mode=s.flight_mode, position_enu=tuple(map(float, p)),
-                                                         lla=(s.lat_deg, s.lon_deg, s.abs_alt_m), heading_deg=s.yaw_deg,
-                                                         battery_pct=s.battery_pct, battery_v=s.battery_v, gnss_fix=fix,
-                                                         gnss_sats=s.satellites, link_quality=1.0 if s.connected else 0.0,
-                                                         mission_index=s.mission_current, mission_count=s.mission_total))
-                except Exception as exc:
-                    log.debug("telemetry not published: %s", exc)
+            try:
+                self._telemetry_once(last_track)
+            except Exception as exc:  # never let the telemetry task die
+                log.debug("telemetry step failed: %s", exc)
+            last_track = np.asarray(self.fs.track[-1]) if self.fs.track else None
+
+    def _telemetry_once(self, last_track) -> None:
+        """Track the flown path, watch the autopilot's mode, publish ``telemetry``."""
+        from mission.bus import Telemetry
+
+        s = self.vehicle.state()
+        if not s.has_position:
+            return
+        p = self.enu_of_state(s)
+        if s.in_air and (last_track is None or np.linalg.norm(p - last_track) > 0.5):
+            self.fs.track.append([round(float(c), 3) for c in p])
+        self._check_autopilot_mode(s)
+        if self.bus is not None:
+            try:
+                fix = {0: "no_gps", 1: "no_fix", 2: "2d", 3: "3d", 4: "dgps", 5: "rtk_float", 6: "rtk_fixed"}.get(s.gps_fix)
+                self.bus.publish_telemetry(Telemetry(state=self.status, armed=s.armed, in_air=s.in_air,
+                                                     flight_mode=s.flight_mode, position_enu=tuple(map(float, p)),
+                                                     lla=(s.lat_deg, s.lon_deg, s.abs_alt_m), heading_deg=s.yaw_deg,
+                                                     battery_pct=s.battery_pct, battery_v=s.battery_v, gnss_fix=fix,
+                                                     gnss_sats=s.satellites, link_quality=1.0 if s.connected else 0.0,
+                                                     mission_index=s.mission_current, mission_count=s.mission_total))
+            except Exception as exc:
+                log.debug("telemetry not published: %s", exc)
 
     async def _on_command(self, cmd):
         from mission.bus import CommandAck
@@ -428,8 +445,10 @@ class MissionController:
         views = [r for r in records if r["kind"] == "view"]
         tracks = [r for r in records if r["kind"] == "track"]
         if not states:
-            return None
+            raise RevisitError(f"{self.out}: the log holds no planner state yet; start a new flight instead")
         st = states[-1]
+        if st.get("decision") is None:
+            raise RevisitError(f"{self.out}: the journalled flight has flown its whole plan; nothing to resume")
         P, cam, rig = self.cfg.planning, self.cfg.camera, self.cfg.rig
         self.planner = OnlinePlanner.from_dict(st["planner"], self.prior, self.bundle.t1.raycasting_scene(), P, cam, rig,
                                                self.opt.planner_options)
@@ -559,8 +578,6 @@ class MissionController:
         decision = None
         if self.resume:
             decision = await self._core(self._restore)
-            if decision is None:
-                raise RevisitError(f"{self.out}: the log holds no planner state yet; start a new flight instead")
             await self._core(self._warm_perception)
             nxt = self._planned_from_decision(decision)
         else:
@@ -612,7 +629,11 @@ class MissionController:
         self._say(rep.text())
         if not rep.ok:
             self.status_set("refused")
-            self.record("end", reason="not feasible")
+            if s.in_air:  # a resumed flight that cannot go on: bring the vehicle home
+                self.return_reason = "not feasible"
+                await self._finish()
+            else:
+                self.record("end", reason="not feasible")
             raise RevisitError("the mission is outside the safety envelope (see feasibility.txt / feasibility.png):\n"
                                + "\n".join(f"  {c.name}: {c.detail}" for c in rep.failures()))
         if not self.yes:
@@ -630,23 +651,28 @@ class MissionController:
         ok = await self._upload(seg, in_flight=not on_ground)
         if not ok:
             raise RevisitError("the first segment could not be uploaded; nothing was flown")
-        if on_ground:
-            self.status_set("takeoff")
-            await self._vcall("arm", self.vehicle.arm)
-            await self._vcall("takeoff", self.vehicle.takeoff, cfg.vehicle.takeoff_altitude_m)
-            await self.vehicle.wait_for(lambda st: st.in_air and st.rel_alt_m > cfg.vehicle.takeoff_altitude_m - 1.0, 120,
-                                        "take-off")
-            self.record("takeoff", rel_alt_m=round(self.vehicle.state().rel_alt_m, 2))
-        self._takeoff_wall = time.monotonic()
-        await self._vcall("start_mission", self.vehicle.start_mission)
-        self.status_set("flying")
-        self.record("mission_started", segment=seg.uid)
-        # ---------------------------------------------------------- the loop
         try:
+            if on_ground:
+                self.status_set("takeoff")
+                await self._vcall("arm", self.vehicle.arm)
+                await self._vcall("takeoff", self.vehicle.takeoff, cfg.vehicle.takeoff_altitude_m)
+                await self.vehicle.wait_for(lambda st: st.in_air and st.rel_alt_m > cfg.vehicle.takeoff_altitude_m - 1.0,
+                                            120, "take-off")
+                self.record("takeoff", rel_alt_m=round(self.vehicle.state().rel_alt_m, 2))
+            self._takeoff_wall = time.monotonic()
+            await self._vcall("start_mission", self.vehicle.start_mission)
+            self.status_set("flying")
+            self.record("mission_started", segment=seg.uid)
+            # ------------------------------------------------------ the loop
             await self._loop()
         except FlightAborted as exc:
             self.record("flight_aborted", reason=str(exc))
             self._say(f"[yellow]{exc}[/]")
+        except Exception as exc:  # a controller fault: bring the vehicle home, keep the results
+            self.abort_reason = f"controller error: {exc}"
+            self.record("controller_error", error=repr(exc))
+            await self._finish()
+            raise RevisitError(f"the flight was ended (return to launch) after an error: {exc}") from exc
         return await self._finish()
 
     async def _confirm(self) -> None:
@@ -722,12 +748,13 @@ class MissionController:
             if arrived and not frames:
                 self.fs.skipped += 1
                 self.record("view_skipped", stop=int(cur.planned.stop), reason="camera did not answer")
-            # release the stop: the vehicle flies on while the core works
             battery_low = self._battery_low()
             if battery_low:
                 self.return_reason = battery_low
-            elif arrived:
-                await self._release(cur)
+            released = False
+            if arrived and not battery_low and self.opt.pipeline:
+                await self._release(cur)    # fly on towards the segment's next stop at once
+                released = True
             nxt = await self._core(self._process_stop, cur, frames)
             self._write_progress()
             if battery_low:
@@ -739,7 +766,7 @@ class MissionController:
                 return
             await self._wait_unpaused()
             self.current = _Stop(nxt, self._seg_stop(nxt))
-            await self._steer(cur, self.current)
+            await self._steer(cur, self.current, released=released or not arrived)
 
     def _battery_low(self) -> str | None:
         s = self.vehicle.state()
@@ -788,19 +815,28 @@ class MissionController:
         k = seg.position_of(cur.seg.stop)
         await self._vcall("set_current(release)", self.vehicle.set_current, seg.release_index[k])
 
-    async def _steer(self, prev: _Stop, nxt: _Stop) -> None:
-        """Keep the vehicle's segment in line with the decision: upload a new segment
-        when the next stop is not the one the vehicle flies to, or the segment runs short."""
+    async def _steer(self, prev: _Stop, nxt: _Stop, released: bool) -> None:
+        """Keep the vehicle's segment in line with the decision.
+
+        The decided stop is the segment's next one: release the hold (if not yet) and,
+        when fewer than two stops are left ahead, upload the refilled segment while the
+        vehicle flies to it. Otherwise upload ``[decided stop] + prior path ahead``: the
+        vehicle, holding at ``prev`` (or flying on, ``pipeline``), turns to it at once."""
         seg = self.uploader.active
         k = seg.position_of(prev.seg.stop)
         ahead = seg.stops[k + 1:] if k is not None else []
         cont = self._continuation(nxt.seg.stop)
-        if ahead and ahead[0].stop == nxt.seg.stop and (len(ahead) >= 2 or not cont):
-            self.record("decision", stop=int(nxt.planned.stop), mode=nxt.planned.mode, upload=False, segment=seg.uid)
+        same = bool(ahead) and ahead[0].stop == nxt.seg.stop
+        if same and not released:
+            await self._release(prev)
+        if same and (len(ahead) >= 2 or not cont):
+            self.record("decision", stop=int(nxt.planned.stop), mode=nxt.planned.mode, upload=False, segment=seg.uid,
+                        moving=True)
             return
         new = self._segment([nxt.seg] + cont)
+        moving = bool(ahead) and (same or released)
         self.record("decision", stop=int(nxt.planned.stop), mode=nxt.planned.mode, upload=True, segment=new.uid,
-                    replaces=seg.uid, vehicle_heading_to=None if not ahead else int(ahead[0].stop))
+                    replaces=seg.uid, moving=moving, vehicle_heading_to=int(ahead[0].stop) if moving else None)
         if not await self._upload(new, in_flight=True):
             raise FlightAborted("the new segment could not be uploaded after retries")
 
@@ -904,7 +940,7 @@ class MissionController:
         self.record("view", publish=False, **rec)
         for ev in events:
             self._target_done(ev)
-        nxt = None if self.return_reason else self._next_view()
+        nxt = self._next_view()  # also on the way home: a resumed flight starts there
         self._write_hulls()
         self.record("track", publish=False, points=self.fs.track[self._track_mark:])
         self._track_mark = len(self.fs.track)

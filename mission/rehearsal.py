@@ -159,8 +159,17 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     plan_stops: list[StopPlan] = []
     with console.status(f"planning ({method}) on {bundle.name} ..."):
         if method == "revisit":
-            prior_path = plan_prior_path(bundle.t1, P, cam, rig, home=home, pad_limit=cfg.vehicle.geofence_margin_m + 200.0)
-            planner = OnlinePlanner(prior_path, bundle.t1.raycasting_scene(), P, cam, rig, options, start=home)
+            import dataclasses
+
+            from planning.online import OnlineOptions
+
+            # views stay inside the geofence: the padding margin is clipped to its margin
+            pad = cfg.vehicle.geofence_margin_m
+            prior_path = plan_prior_path(bundle.t1, P, cam, rig, home=home, pad_limit=pad)
+            opts = options or OnlineOptions()
+            if opts.pad_limit_m is None:
+                opts = dataclasses.replace(opts, pad_limit_m=pad)
+            planner = OnlinePlanner(prior_path, bundle.t1.raycasting_scene(), P, cam, rig, opts, start=home)
             prior_views = int(len(prior_path.views))
         else:
             from planning.baselines import coverage_flight, region_division

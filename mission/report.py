@@ -35,9 +35,15 @@ def _draw_t1(ax, mesh, max_faces: int = 60000) -> None:
     idx = np.flatnonzero(b)
     if len(idx) > max_faces:
         idx = idx[np.linspace(0, len(idx) - 1, max_faces).astype(int)]
+    lo, hi = mesh.bounds
+    ax.add_patch(__import__("matplotlib.patches", fromlist=["Rectangle"]).Rectangle(
+        (lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], facecolor="#f2efe6", edgecolor="#bbb", zorder=0, label="T1 extent"))
+    if len(idx) == 0:
+        return
     tri = mesh.triangles[idx]
     z = tri[:, :, 2].mean(axis=1)
-    pc = PolyCollection(tri[:, :, :2], array=z, cmap="Greys", edgecolors="none", alpha=0.8, zorder=1)
+    pc = PolyCollection(tri[:, :, :2], array=z, cmap="Greys", edgecolors="none", alpha=0.9, zorder=1)
+    pc.set_clim(lo[2] - 0.5 * (hi[2] - lo[2]), hi[2])  # low roofs light grey, towers dark
     ax.add_collection(pc)
 
 

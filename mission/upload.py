@@ -183,18 +183,25 @@ class SegmentUploader:
         return out
 
     async def switch_to_start(self, segment: Segment) -> bool:
-        """Make item 0 current and wait until telemetry confirms it (index 0 of the
-        segment's count). True when ``set_current`` had to be sent (the autopilot kept
-        another index after the upload)."""
+        """Make item 0 current and wait until telemetry confirms it. True when
+        ``set_current(0)`` had to be sent (the autopilot kept another index).
+
+        Confirmed = MISSION_CURRENT reports the new count and an index between 0 and the
+        first stop's waypoint (a gimbal item before it is done at once and the index
+        moves on to the waypoint)."""
         from mission.vehicle import VehicleError
 
         n = len(segment.items)
+        first_wp = segment.wp_index[0] if segment.wp_index else 0
+
+        def reset(s) -> bool:
+            return s.mission_total == n and s.mission_current == 0
 
         def at_start(s) -> bool:
-            return s.mission_current == 0 and s.mission_total == n
+            return s.mission_total == n and 0 <= s.mission_current <= first_wp
 
         try:
-            await self.vehicle.wait_for(at_start, 0.6, "item 0 of the new segment")
+            await self.vehicle.wait_for(reset, 0.6 if first_wp == 0 else 0.3, "item 0 of the new segment")
             return False
         except VehicleError:
             pass

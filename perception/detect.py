@@ -116,3 +116,21 @@ def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, re
         return geometry & ~dont_care
     near = cv2.dilate(geometry.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach_px + 1,) * 2)) > 0
     return (geometry | (appearance & near)) & ~dont_care
+
+
+def hull_silhouettes(hulls: list[np.ndarray], K: np.ndarray, position: np.ndarray, rotation: np.ndarray,
+                     shape: tuple[int, int]) -> np.ndarray:
+    """``(h, w) bool`` image of the convex 3D bodies spanned by each ``(N, 3)`` point set:
+    under a pinhole the silhouette of a convex body is the 2D convex hull of its projected
+    points (bodies reaching behind the camera are skipped)."""
+    m = np.zeros(shape, np.uint8)
+    for pts in hulls:
+        pc = (np.asarray(pts) - position) @ rotation
+        if len(pc) < 3 or np.any(pc[:, 2] <= 0.5):
+            continue
+        uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        if np.all(uv[:, 0] < 0) or np.all(uv[:, 1] < 0) or np.all(uv[:, 0] >= shape[1]) or np.all(uv[:, 1] >= shape[0]):
+            continue
+        hull = cv2.convexHull(np.round(uv).astype(np.int32))
+        cv2.fillConvexPoly(m, hull, 1)
+    return m > 0

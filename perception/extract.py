@@ -16,7 +16,7 @@ Revisit replaces DUSt3R with the known geometry:
 3. DBSCAN (open3d, ``cluster_eps_m``), then each cluster is filled down to the ground
    (a T1 terrain height model): a raised building's volume is the whole building, a
    removed one reaches down to the uncovered ground.
-4. Clusters closer than ``merge_distance_m`` are merged; a cluster touching a T1
+4. Clusters closer than ``merge_distance_m`` or stacked in plan view are merged; a cluster touching a T1
    building is completed with that building (``BuildingObjects``: the change volume of a
    raised, extended or removed building is the whole building); clusters with fewer than
    ``min_cluster_points`` points or a hull volume under ``min_change_volume_m3`` dropped.
@@ -121,7 +121,7 @@ class BuildingObjects:
         self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
-    def touching(self, cluster: np.ndarray, contact_m: float = 1.0, min_fraction: float = 0.03) -> list[int]:
+    def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch."""
         if self.tree is None or not len(cluster):
             return []
@@ -145,7 +145,8 @@ def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarra
     return u, v, z
 
 
-def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
+                     behind: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
     points vote where T1 shows them (depth within 1.5 m + 1 %), T2 points where they are
     not behind T1. Masks are dilated by ``tolerance_px`` (pose residuals)."""
@@ -153,6 +154,7 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
 
     votes = np.zeros(len(points), np.int32)
     hits = np.zeros(len(points), np.int32)
+    behind = np.zeros(len(points), bool) if behind is None else np.asarray(behind, bool)
     for rec in views:
         h, w = rec.mask.shape
         u, v, z = _project(points, rec)
@@ -163,7 +165,10 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
         d = np.where(np.isfinite(d), d, np.inf)
         zi = z[idx]
         tol = 1.5 + 0.01 * zi
-        seen = np.where(from_t1[idx], np.abs(d - zi) < tol, zi < d + tol)
+        # T1 points vote where T1 shows them; T2 points in front of T1 where not hidden;
+        # T2 points behind T1 (uncovered ground, an excavation) lie behind T1 by nature:
+        # they vote wherever they project (the T1 surface in front of them is what changed)
+        seen = np.where(from_t1[idx], np.abs(d - zi) < tol, (zi < d + tol) | behind[idx])
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
         m = rec.mask
         if tolerance_px:
@@ -200,8 +205,9 @@ def _dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
     return np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False))
 
 
-def _merge_groups(groups: list[np.ndarray], distance: float) -> list[list[int]]:
-    """Union-find over clusters whose closest points are within ``distance``."""
+def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.5) -> list[list[int]]:
+    """Union-find over clusters whose closest points are within ``distance`` or whose
+    plan-view bounding boxes overlap by ``overlap`` of the smaller one."""
     from scipy.spatial import cKDTree
 
     n = len(groups)
@@ -218,6 +224,13 @@ def _merge_groups(groups: list[np.ndarray], distance: float) -> list[list[int]]:
         for j in range(i + 1, n):
             lo_i, hi_i = groups[i].min(0), groups[i].max(0)
             lo_j, hi_j = groups[j].min(0), groups[j].max(0)
+            # stacked parts of one change (a raised building: old roof below, new top
+            # above) overlap in plan view even when far apart in height
+            ov = np.maximum(0.0, np.minimum(hi_i[:2], hi_j[:2]) - np.maximum(lo_i[:2], lo_j[:2])).prod()
+            ai, aj = np.prod(np.maximum(hi_i[:2] - lo_i[:2], 0.5)), np.prod(np.maximum(hi_j[:2] - lo_j[:2], 0.5))
+            if ov >= overlap * min(ai, aj):
+                parent[find(i)] = find(j)
+                continue
             if np.any(lo_i - hi_j > distance) or np.any(lo_j - hi_i > distance):
                 continue
             d, _ = trees[j].query(groups[i], k=1, distance_upper_bound=distance)
@@ -256,7 +269,7 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
     S = np.concatenate(src)
     keep = _voxel_unique(P, S, params.voxel_m)
     P, S = P[keep], S[keep]
-    votes, hits = view_consistency(P, S == 0, views)
+    votes, hits = view_consistency(P, S == 0, views, behind=S == 2)
     ok = (votes >= min(params.min_view_support, len(views))) & (hits >= 0.6 * votes) & (hits >= 1)
     P, S = P[ok], S[ok]
     if len(P) < params.min_cluster_points:
@@ -280,19 +293,16 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
         t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
         t2_added = int((Qs == 1).sum())
-        if buildings is not None and params.complete_buildings:
-            extra = [buildings.points_of(g) for g in buildings.touching(Q)]
-            if extra:
-                Q = np.concatenate([Q] + extra)
-                Qs = np.concatenate([Qs] + [np.full(len(e), 3, np.int8) for e in extra])
-                gz = ground.height(Q)
-                above = Q[:, 2] - gz
         # fill down to the ground: the change volume reaches the terrain (and up to it
         # from below: an excavation's volume is between the old and the new surface)
         off = np.abs(above) > 1.0
         down = Q[off].copy()
         down[:, 2] = gz[off]
         full = np.concatenate([Q, down]) if len(down) else Q
+        if buildings is not None and params.complete_buildings:
+            extra = [buildings.points_of(g) for g in buildings.touching(full)]
+            if extra:
+                full = np.concatenate([full] + extra)
         vol = hull_volume(full)
         if vol < params.min_change_volume_m3:
             continue

@@ -84,12 +84,39 @@ class SiftMatcher:
         return ratio_match(a.descriptors, b.descriptors, self.ratio, self.flann)
 
 
+class OrbMatcher:
+    """OpenCV ORB at ``scale`` + brute-force Hamming kNN + ratio test + mutual check
+    (faster, weaker than SIFT on weak texture)."""
+
+    def __init__(self, scale: float = 0.5, max_features: int = 4000, ratio: float = 0.8):
+        self.scale = float(scale)
+        self.ratio = float(ratio)
+        self.orb = cv2.ORB_create(nfeatures=int(max_features), fastThreshold=7)
+        self.bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+
+    def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features:
+        gray = to_gray(rgb, self.scale)
+        m = None
+        if mask is not None:
+            m = cv2.resize(mask.astype(np.uint8) * 255, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
+        kps, desc = self.orb.detectAndCompute(gray, m)
+        if desc is None or not kps:
+            return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), rgb.shape[:2])
+        pts = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / self.scale - 0.5
+        return Features(pts, desc, rgb.shape[:2])
+
+    def match(self, a: Features, b: Features) -> np.ndarray:
+        return ratio_match(a.descriptors, b.descriptors, self.ratio, self.bf)
+
+
 def ratio_match(da: np.ndarray, db: np.ndarray, ratio: float, flann=None) -> np.ndarray:
     """``(M, 2)`` index pairs passing Lowe's ratio test in both directions' nearest
     neighbour (mutual check)."""
     if len(da) < 2 or len(db) < 2:
         return np.zeros((0, 2), np.int64)
     flann = flann or cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
+    if da.dtype != np.float32 and not isinstance(flann, cv2.BFMatcher):
+        da, db = da.astype(np.float32), db.astype(np.float32)
     knn = flann.knnMatch(da, db, k=2)
     ia, ib, d1, d2 = [], [], [], []
     for m in knn:
@@ -117,8 +144,10 @@ def make_matcher(params) -> FeatureMatcher:
     """The matcher named by ``params.matcher`` (``perception.config.DetectionParams``)."""
     if params.matcher == "sift":
         return SiftMatcher(params.detect_scale, params.sift_contrast, params.max_features, params.ratio)
+    if params.matcher == "orb":
+        return OrbMatcher(params.detect_scale, params.max_features, params.ratio)
     if params.matcher in ("loftr", "disk_lightglue"):
         from perception.learned import LearnedMatcher
 
         return LearnedMatcher(params.weights_path, params.device, params.detect_scale)
-    raise ValueError(f"unknown matcher {params.matcher!r}; expected 'sift', 'loftr' or 'disk_lightglue'")
+    raise ValueError(f"unknown matcher {params.matcher!r}; expected 'sift', 'orb', 'loftr' or 'disk_lightglue'")

@@ -212,7 +212,7 @@ def align_to_mesh(scene, local_points: np.ndarray, local_centres: np.ndarray, gn
 
 
 def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: Pose, scene,
-             gnss_sigma_m: float = (1.0, 1.0), icp_iterations: int = 25, fit_m: float = 1.0,
+             gnss_sigma_m: tuple[float, float] = (1.0, 1.0), icp_iterations: int = 15, fit_m: float = 1.0,
              min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5) -> TwoView:
     """Matched pixels ``x1, x2 (N, 2)`` of two captures with reported poses -> triangulated
     world points aligned to T1 and refined poses (module docstring, steps 1-3).

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from perception.config import DetectionParams
-from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask
+from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes
 from perception.extract import BuildingObjects, ChangeCluster, GroundModel, ViewRecord, extract_changes
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import Pose, photo_consistency, ray_range_compare, two_view
@@ -289,6 +289,10 @@ class ChangePerception:
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]
         clusters = extract_changes(recent, self.ground, p, buildings=self.buildings)
+        # the fused mask also holds the silhouettes of the 3D change clusters (from the
+        # latest views): textureless roofs and parts no partner overlapped
+        if clusters and p.cluster_silhouettes:
+            fused = fused | (hull_silhouettes([c.points for c in clusters], self.K_s, pose.position, pose.rotation, shape) & ~dont)
         timings["extraction"] += time.perf_counter() - t0
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))

@@ -19,7 +19,12 @@ Revisit therefore first *associates*, then applies the paper's rule:
 - Not associated: the cluster is a different change area and goes to the queue (merged
   by the same rule into a queued area it is associated with). Clusters associated with
   an area already explored (``done``) are ignored so the drone does not return to it.
-- With no current target, the queued or new area nearest the drone becomes current
+- Confirmation (not in the paper): a new area enters the queue as *tentative* and is
+  confirmed once ``min_updates`` frames have seen it (the extraction over the latest 8
+  views drops a one-frame artefact on the next frame); a tentative area not seen again
+  within ``tentative_frames`` frames is forgotten. ``min_updates=1`` is the paper's
+  immediate behaviour.
+- With no current target, the confirmed area nearest the drone becomes current
   (Algorithm 1 line 10: the nearest change area). ``finish_current`` (the planner found no
   candidate view left, lines 21-22) pushes T^t to ``done`` and pops the nearest queued.
 
@@ -129,11 +134,17 @@ def _thin(points: np.ndarray, voxel: float = 0.5, max_points: int = 60_000) -> n
 class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
-    def __init__(self, phi: float = 0.3, gap_m: float = 2.0):
+    def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
+        if min_updates < 1:
+            raise ValueError(f"min_updates must be >= 1, got {min_updates}")
         self.phi = float(phi)
         self.gap_m = float(gap_m)
+        self.min_updates = int(min_updates)
+        self.tentative_frames = int(tentative_frames)
+        self._frame = 0
+        self._seen: dict[int, int] = {}  # target id -> last frame that saw it
         self._current: Target | None = None
         self._queue: list[Target] = []
         self._done: list[Target] = []
@@ -146,7 +157,12 @@ class TargetTracker:
 
     @property
     def queue(self) -> list[Target]:
-        return list(self._queue)
+        """Confirmed change areas waiting (tentative ones are not listed)."""
+        return [q for q in self._queue if q.updates >= self.min_updates]
+
+    @property
+    def tentative(self) -> list[Target]:
+        return [q for q in self._queue if q.updates < self.min_updates]
 
     @property
     def done(self) -> list[Target]:
@@ -178,6 +194,8 @@ class TargetTracker:
         """Feed this frame's candidate clusters; returns the current target T^t (or None)."""
         pos = np.asarray(drone_position, float).reshape(3)
         self._last_position = pos
+        self._frame += 1
+        touched: set[int] = set()
         order = sorted(range(len(clusters)), key=lambda i: float(np.min(np.linalg.norm(clusters[i].points - pos, axis=1))))
         for i in order:
             c = clusters[i]
@@ -193,22 +211,32 @@ class TargetTracker:
             for k, q in enumerate(self._queue):
                 assoc, iou = self._associated(q, c.points)
                 if assoc:
+                    if q.id in touched:  # one update per area and frame
+                        break
                     self._queue[k] = self._apply_rule(q, c, iou)
+                    touched.add(q.id)
+                    self._seen[q.id] = self._frame
                     break
             else:
                 t = self._make(c.points, c.kind)
                 t.history.append("new")
                 self._queue.append(t)
+                touched.add(t.id)
+                self._seen[t.id] = self._frame
+        # forget tentative areas not seen again in time
+        self._queue = [q for q in self._queue if q.updates >= self.min_updates
+                       or self._frame - self._seen.get(q.id, self._frame) < self.tentative_frames]
         if self._current is None:
             self._pop_nearest()
         return self._current
 
     def _pop_nearest(self) -> None:
-        if not self._queue:
+        ready = [k for k, q in enumerate(self._queue) if q.updates >= self.min_updates]
+        if not ready:
             self._current = None
             return
-        d = [float(np.min(np.linalg.norm(q.points - self._last_position, axis=1))) for q in self._queue]
-        self._current = self._queue.pop(int(np.argmin(d)))
+        d = [float(np.min(np.linalg.norm(self._queue[k].points - self._last_position, axis=1))) for k in ready]
+        self._current = self._queue.pop(ready[int(np.argmin(d))])
 
     def finish_current(self) -> None:
         """The planner found T^t explored: push it to ``done``, pop the nearest queued area."""

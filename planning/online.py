@@ -139,7 +139,7 @@ class OnlineOptions:
     prior_order: Literal["tour", "nearest"] = "tour"
     require_unseen: bool = True
     final_tsp: bool = True
-    max_target_views: int = 25
+    max_target_views: int = 12  #: explore stops spent on one target at most
     target_spacing_m: float | None = None  #: hull sample spacing (default: planning.sample_spacing_m)
     max_target_samples: int = 200  #: coarser hull spacing for big hulls
     hull_tolerance_m: float = 2.0  #: a new hull version within this of the old keeps S_rt, V_rt
@@ -607,17 +607,21 @@ class OnlinePlanner:
 
     # ------------------------------------------------------------------ state
     def to_dict(self) -> dict:
-        """Serialisable planner state (JSON-safe)."""
-        def stop_rec(s: int) -> dict:
-            # rotations are the rig's standard orientations (rebuilt from the indices)
-            return {"stop": s, "position": self.stop_pos[s].tolist(), "orientation": self.stop_ori[s].tolist(),
-                    "source": self.stop_src[s], "target": int(self.stop_target[s])}
-
+        """Serialisable planner state (JSON-safe, compact: the stops made online are stored as
+        columns -- positions to the millimetre, orientation indices, source letters; their
+        rotations are the rig's standard orientations and are rebuilt on load)."""
+        extra = range(self.n_prior_stops, self.n_stops)
+        src_code = {SRC_REALTIME: "r", SRC_BRIDGE: "b", SRC_PRIOR: "p"}
         t = self.target
         return {
-            "version": 1,
+            "version": 2,
             "n_prior_stops": self.n_prior_stops,
-            "stops": [stop_rec(s) for s in range(self.n_prior_stops, self.n_stops)],
+            "stops": {
+                "positions": [[round(float(c), 3) for c in self.stop_pos[s]] for s in extra],
+                "orientations": ["".join(str(int(o)) for o in self.stop_ori[s]) for s in extra],
+                "sources": "".join(src_code[self.stop_src[s]] for s in extra),
+                "targets": [int(self.stop_target[s]) for s in extra],
+            },
             "visited": [int(s) for s in self.visited],
             "erased": sorted(int(s) for s in self.erased),
             "pending": [int(s) for s in self.pending],
@@ -640,12 +644,14 @@ class OnlinePlanner:
         if int(state.get("n_prior_stops", -1)) != p.n_prior_stops:
             raise ValueError("planner state belongs to a different prior path "
                              f"({state.get('n_prior_stops')} prior stops, this one has {p.n_prior_stops})")
+        if int(state.get("version", 0)) != 2:
+            raise ValueError(f"unsupported planner state version {state.get('version')!r} (expected 2)")
         rots = orientation_rotations(rig.tilt_deg)
-        for rec in state["stops"]:
-            ori = np.asarray(rec["orientation"], dtype=np.int64)
-            s = p._add_stop(rec["position"], rots[ori], ori, rec["source"], rec["target"])
-            if s != rec["stop"]:
-                raise ValueError("planner state has non-contiguous stop ids")
+        src_name = {"r": SRC_REALTIME, "b": SRC_BRIDGE, "p": SRC_PRIOR}
+        st = state["stops"]
+        for pos, ori_s, src, tgt in zip(st["positions"], st["orientations"], st["sources"], st["targets"]):
+            ori = np.array([int(c) for c in ori_s], dtype=np.int64)
+            p._add_stop(pos, rots[ori], ori, src_name[src], int(tgt))
         p.position = np.asarray(state["position"], dtype=np.float64)
         p._prior_rows(state["visited"])
         for s in state["visited"]:

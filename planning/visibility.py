@@ -128,7 +128,8 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     # xy grid of samples, sorted by cell id (row-major)
     lo = pts[:, :2].min(axis=0)
     ext = np.maximum(pts[:, :2].max(axis=0) - lo, 1e-6)
-    cell = float(np.clip(math.sqrt(ext[0] * ext[1] / n) * 4.0, 1.0, 50.0))
+    cell = float(np.clip(math.sqrt(ext[0] * ext[1] / n) * 2.0, 1.0, 10.0))  # fine cells: tight footprint rows
+    cell = max(cell, math.sqrt(ext[0] * ext[1] / 4e6))  # at most ~4 M cells
     ncol = int(ext[0] // cell) + 1
     nrow = int(ext[1] // cell) + 1
     cidx = ((pts[:, :2] - lo) // cell).astype(np.int64)

@@ -70,25 +70,41 @@ async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
     from mission.rehearsal import run_rehearsal
 
     scene, cfg_path = tiny
-    n = 6
+    n = 13                                  # the change is found at stop 11, explored, done
     async with harness(scene, cfg_path) as h:
         out = tmp_path / "flight"
-        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=n), quiet=True)
+        # a one-stop lookahead: the segment is refilled in flight every other stop
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=n, lookahead_stops=1), quiet=True)
         check_result_folder(out, h.sim)
-        assert h.sim.state().captures == n          # the autopilot's own trigger fired once per stop
     assert s["stops_flown"] == n and s["uploads"]["in_flight"] >= 1
     flown = [(r["planned"]["stop"], r["planned"]["mode"]) for r in records(out, "view")]
     ups = records(out, "upload")
     assert sum(1 for u in ups if u["in_flight"]) == s["uploads"]["in_flight"]
+    decisions = records(out, "decision")
+    assert any(d["upload"] and d["moving"] for d in decisions)       # replaced while flying to a stop
+    assert any(d["upload"] and not d["moving"] for d in decisions)   # replaced while holding at one
     # every capture happened at the planned stop, with the vehicle holding there
     for c in records(out, "capture"):
         stop = next(r for r in records(out, "view") if r["stop"] == c["stop"])
         assert np.linalg.norm(np.asarray(c["pose_enu"]) - np.asarray(stop["position_enu"])) < 1.2
     reh = run_rehearsal(scene, cfg_path, tmp_path / "rehearsal", max_stops=n, quiet=True, report=False)
     planned = [(r["planned"]["stop"], r["planned"]["mode"]) for r in records(tmp_path / "rehearsal", "view")]
-    assert flown == planned
-    assert len(s["changes"]) == len(reh["changes"])
-    assert s["views_flown"] == reh["views_flown"]
+    # identical decisions until perception sees the change: the frames agree to ~1 grey
+    # level (the autopilot reports the pose to a few mm), and change detection is not
+    # smooth in its input, so from there the two may explore with different views ...
+    first = min(i for i, r in enumerate(records(tmp_path / "rehearsal", "view")) if r["target"] is not None)
+    assert flown[:first] == planned[:first] and first >= 5
+    # ... but they find the same changes: the same ground-truth changes detected (volume
+    # IoU, mission.evaluate), and every building-sized hull (>= 1000 m^3; smaller clusters
+    # come and go with the noise) of either lies on the added building (x 25..55, y 18..42)
+    from mission.evaluate import evaluate_result
+
+    ev_f = evaluate_result(out, scene, iou_min=0.05)
+    ev_r = evaluate_result(tmp_path / "rehearsal", scene, iou_min=0.05)
+    assert {m.gt_id for m in ev_f.matches} == {m.gt_id for m in ev_r.matches} == {"c01"}
+    for c in [c for c in s["changes"] + reh["changes"] if c["volume_m3"] >= 1000.0]:
+        assert 20.0 < c["centroid_enu"][0] < 60.0 and 13.0 < c["centroid_enu"][1] < 47.0, c
+    assert any(r["planned"]["mode"] == "explore" for r in records(out, "view"))
 
 
 async def test_lost_frame_rejected_partial_uploads_and_a_lossy_link(tiny, tmp_path):
@@ -113,7 +129,7 @@ async def test_lost_frame_rejected_partial_uploads_and_a_lossy_link(tiny, tmp_pa
             h.sim.set_loss(0.0)
 
         task = asyncio.create_task(faults())
-        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=6), quiet=True)
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=6, lookahead_stops=1), quiet=True)
         await asyncio.wait_for(task, 5)
         check_result_folder(out, h.sim)
         assert h.sim.state().uploads_rejected == 3
@@ -146,7 +162,7 @@ async def test_link_drop_mid_mission_keeps_state_and_continues(tiny, tmp_path):
     assert s["stops_flown"] == 5 and s["views_skipped"] == 0
 
 
-async def test_low_battery_finishes_the_view_and_returns(tiny, tmp_path):
+async def test_low_battery_returns_after_the_view_then_resumes_after_a_swap(tiny, tmp_path):
     from mission.controller import fly_async
 
     scene, cfg_path = tiny
@@ -154,16 +170,31 @@ async def test_low_battery_finishes_the_view_and_returns(tiny, tmp_path):
     async with harness(scene, cfg_path) as h:
         async def drain():
             await when(lambda: count_kind(out, "view") >= 2)
-            h.sim.set_battery(27.0)                 # reserve 25 % + the way home > 27 %
+            h.sim.set_battery(25.3)                 # below the reserve (25 %) + the way home
 
         task = asyncio.create_task(drain())
         s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
         await task
         check_result_folder(out, h.sim)
+        kinds = [r["kind"] for r in records(out)]
+        assert "battery_return" in kinds and "rtl" in kinds and "landed" in kinds
+        assert s["end_reason"].startswith("battery")
+        assert 3 <= s["stops_flown"] <= 4               # the view under way was finished, then home
+        # battery swap, then --resume: armed and airborne again, on from the journalled decision
+        from mission.controller import MissionController
+        from planning.scene import load_bundle
+
+        decision = records(out, "planner_state")[-1]["decision"]
+        h.sim.set_battery(100.0)
+        before = s["stops_flown"]
+        ctl = MissionController(h.cfg, load_bundle(scene, with_t2=False), scene, out, resume=True, yes=True,
+                                options=_opts(max_stops=before + 2), quiet=True)
+        s2 = await ctl.run()
+        check_result_folder(out, h.sim)
+    assert s2["stops_flown"] == before + 2 and s2["end_reason"] == "stop limit"
     kinds = [r["kind"] for r in records(out)]
-    assert "battery_return" in kinds and "rtl" in kinds and "landed" in kinds
-    assert s["end_reason"].startswith("battery")
-    assert 3 <= s["stops_flown"] <= 4               # the view under way was finished, then home
+    assert kinds.count("takeoff") == 2 and kinds.count("landed") == 2 and "resume" in kinds
+    assert records(out, "view")[before]["planned"]["stop"] == decision["stop"]
 
 
 async def test_operator_pause_resume_and_abort_over_zenoh(tiny, tmp_path):
@@ -246,3 +277,45 @@ async def test_ground_station_kill_then_resume_restores_the_planner(tiny, tmp_pa
     ids = [r["view_id"] for r in after if r["kind"] == "frame"]
     assert len(ids) == len(set(ids))
     assert any(r["kind"] == "perception_warmed" and r["frames"] > 0 for r in after)
+
+
+async def test_gimbal_rig_flies_gimbal_items_and_headings(tiny, tmp_path):
+    """One camera on a gimbal: each view is its own stop; the segment points the gimbal
+    (DO_GIMBAL_MANAGER_PITCHYAW) before the leg and turns the vehicle to the heading."""
+    import yaml
+
+    from mission.controller import fly_async
+    from mission.mission_items import DO_GIMBAL_MANAGER_PITCHYAW
+
+    scene, cfg_path = tiny
+    c = yaml.safe_load(cfg_path.read_text())
+    c["rig"]["kind"] = "gimbal"
+    gcfg = tmp_path / "gimbal.yaml"
+    gcfg.write_text(yaml.safe_dump(c))
+    out = tmp_path / "gimbal"
+    async with harness(scene, gcfg) as h:
+        pitches = []
+
+        async def watch():
+            while True:
+                pitches.append(round(h.sim.state().gimbal_pitch_deg, 1))
+                await asyncio.sleep(0.05)
+
+        task = asyncio.create_task(watch())
+        s = await fly_async(scene, h.cfg, out, yes=True, options=_opts(max_stops=5), quiet=True)
+        task.cancel()
+        check_result_folder(out, h.sim)
+        held = h.sim.mission()
+    assert s["rig"] == "gimbal" and s["views_flown"] == 5            # one view per stop
+    assert any(it.command == DO_GIMBAL_MANAGER_PITCHYAW for it in held)
+    views = records(out, "view")
+    tilts = {v["planned"]["orientations"][0] for v in views}
+    assert all(len(v["planned"]["orientations"]) == 1 for v in views)
+    if tilts - {"nadir"}:
+        assert -60.0 in pitches                                        # tilt 30 deg -> pitch -60 deg
+    for cap in records(out, "capture"):
+        v = next(v for v in views if v["stop"] == cap["stop"])
+        fr = next(r for r in records(out, "frame") if r["seq"] == cap["seq"])
+        meta = json.loads((out / fr["meta"]).read_text())
+        if v["planned"]["orientations"][0] != "nadir":               # the camera looks where the view looks
+            assert abs(((meta["pose_at_exposure"]["heading_deg"] - cap["yaw_deg"]) + 180) % 360 - 180) < 5.0

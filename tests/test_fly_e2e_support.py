@@ -29,14 +29,20 @@ def tiny_scene(root: Path) -> Path:
                                  changes=[("c01", "added", (40, 30, 30, 24, 25))])
 
 
-def tiny_config(path: Path, width: int = 320, safe_height: float = 80.0, spacing: float = 6.0,
+def tiny_config(path: Path, width: int = 320, safe_height: float = 70.0, spacing: float = 6.0,
                 home=(0.0, -60.0, 0.0)) -> Path:
+    """320 px camera, view plane at 70 m, full-scale feature detection: on ``tiny_scene``
+    the rehearsal finds the added building after 11 stops."""
     from rehearsal_scenes import small_config
 
     small_config(path, width=width)
     c = yaml.safe_load(path.read_text())
     c["planning"].update(safe_height_m=safe_height, sample_spacing_m=spacing)
     c["vehicle"]["home_enu"] = list(home)
+    c["perception"]["detect_scale"] = 1.0
+    # the emulator runs x30 while the ground station works in wall time (captures,
+    # perception): the vehicle hovers 30x longer in sim time than it would for real
+    c["vehicle"]["battery_capacity_wh"] = 600.0
     c["bus"].update(capture_timeout_s=2.0, capture_retries=2)
     path.write_text(yaml.safe_dump(c, sort_keys=False))
     return path

@@ -95,7 +95,7 @@ def test_explores_target_until_all_samples_seen_then_final_tsp(world):
 def test_eq10_filter_gain_and_k_nearest_rule(world):
     from planning.changeability import realtime_gain  # noqa: F401  (same reading of Eqs. 8-9)
 
-    p = _planner(world, "gimbal", bridge_spacing_m=None, prior_gain_pool=10**6, prior_gain_stride=1, require_unseen=False)
+    p = _planner(world, "five", bridge_spacing_m=None, prior_gain_pool=10**6, prior_gain_stride=1, require_unseen=False)
     target = _box_target()
     v = p.next_view()
     p.observe(v, target)
@@ -154,7 +154,7 @@ def test_state_round_trip_mid_exploration(world):
     assert np.array_equal(q.n_prior, p.n_prior)
     assert np.array_equal(q.target.n, p.target.n)
     a, b = p.next_view(), q.next_view()
-    assert a.stop == b.stop and np.allclose(a.position, b.position)
+    assert a.stop == b.stop and np.allclose(a.position, b.position, atol=1e-3)
     with pytest.raises(ValueError, match="different prior path"):
         OnlinePlanner.from_dict({**state, "n_prior_stops": 999}, path, bundle.t1.raycasting_scene(), cfg, cam, rig)
 

@@ -18,7 +18,7 @@ from perception_scenes import box_corners, box_mesh
 CAM = CameraConfig(width=320, height=240)
 KEPT = (0.0, 0.0, 20.0, 20.0, 30.0)
 REMOVED = (30.0, -25.0, 16.0, 12.0, 20.0)
-ADDED = (-30.0, 25.0, 18.0, 14.0, 25.0)
+ADDED = (-25.0, 25.0, 18.0, 14.0, 25.0)
 PARAMS = {"detect_scale": 1.0, "max_features": 3000}
 
 
@@ -61,7 +61,7 @@ def test_added_box_is_found_where_it_is(changed_flight):
     best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth))
     assert best.kind == "added"
     assert np.linalg.norm(best.centroid[:2] - np.array(ADDED[:2])) < 5.0
-    assert hull_iou(best.points, truth) > 0.45
+    assert hull_iou(best.points, truth) > 0.6
 
 
 def test_removed_box_hull_overlaps_the_old_volume(changed_flight):
@@ -69,7 +69,7 @@ def test_removed_box_hull_overlaps_the_old_volume(changed_flight):
     truth = box_corners(*REMOVED)
     best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth))
     assert best.kind == "removed"
-    assert hull_iou(best.points, truth) > 0.5
+    assert hull_iou(best.points, truth) > 0.7
 
 
 def test_kept_box_is_not_a_target(changed_flight):

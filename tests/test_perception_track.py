@@ -33,7 +33,7 @@ def test_convex_hull_faces_point_outward():
 
 
 def test_partial_view_is_merged_and_fresh_view_replaces():
-    tr = TargetTracker(phi=0.3)
+    tr = TargetTracker(phi=0.3, min_updates=1)
     west = ChangeCluster(box_points([0, 0, 0], [10, 20, 15]), "added")
     t = tr.update([west], np.zeros(3))
     assert t is not None and t.kind == "added"
@@ -50,7 +50,7 @@ def test_partial_view_is_merged_and_fresh_view_replaces():
 
 
 def test_disjoint_far_cluster_is_queued_not_merged():
-    tr = TargetTracker(phi=0.3)
+    tr = TargetTracker(phi=0.3, min_updates=1)
     near = ChangeCluster(box_points([0, 0, 0], [10, 10, 10]), "added")
     far = ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=1), "removed")
     t = tr.update([far, near], np.array([0.0, 0.0, 100.0]))
@@ -65,6 +65,20 @@ def test_disjoint_far_cluster_is_queued_not_merged():
     assert t.kind == "removed" and not tr.queue
     tr.finish_current()
     assert tr.current is None and len(tr.done) == 2
+
+
+def test_new_area_is_confirmed_by_a_second_frame_and_one_offs_are_forgotten():
+    tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2)
+    real = lambda seed: ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=seed), "added")
+    ghost = ChangeCluster(box_points([60, 0, 0], [70, 10, 10], seed=9), "removed")
+    assert tr.update([real(0), ghost], np.zeros(3)) is None
+    assert len(tr.tentative) == 2 and not tr.queue
+    t = tr.update([real(1)], np.zeros(3))
+    assert t is not None and t.kind == "added" and t.updates == 2
+    tr.update([], np.zeros(3))
+    assert not tr.tentative  # the ghost was seen once only
+    tr.finish_current()
+    assert tr.current is None and len(tr.done) == 1
 
 
 def test_bad_phi_is_rejected():
