@@ -153,17 +153,19 @@ def main() -> None:
         all_frames += out["frames"]
         all_changes += out["changes"]
 
-    t = Table(title="per-frame masks (frames with ground-truth change)")
-    for c in ("cue", "precision", "recall", "F1 mean", "F1 pooled"):
+    t = Table(title="per-frame masks (frames with ground-truth change; 'aligned': frames with an overlapping earlier capture)")
+    for c in ("cue", "precision", "recall", "F1 mean", "F1 mean (aligned)", "F1 pooled"):
         t.add_column(c)
     with_gt = [f for f in all_frames if f["gt"] > 0.002 * f["area"]]
     for cue in ("fused", "geometry", "appearance"):
         f1s = [prf(f[cue][0], f[cue][1], f["gt"])[2] for f in with_gt]
+        f1a = [prf(f[cue][0], f[cue][1], f["gt"])[2] for f in with_gt if f["aligned"]]
         tp = sum(f[cue][0] for f in all_frames)
         pr = sum(f[cue][1] for f in all_frames)
         g = sum(f["gt"] for f in all_frames)
         p, r, f1 = prf(tp, pr, g)
-        t.add_row(cue, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-", f"{f1:.2f}")
+        t.add_row(cue, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-",
+                  f"{np.mean(f1a):.2f}" if f1a else "-", f"{f1:.2f}")
     console.print(t)
     t = Table(title="per-change hull volume IoU")
     for c in ("change", "kind", "what", "IoU", "target kind", "targets", "false", "GT m3", "hull m3"):

@@ -60,8 +60,9 @@ class DetectionParams:
     min_cluster_points: int = 30
     min_change_volume_m3: float = 150.0
     merge_distance_m: float = 2.0
-    cluster_silhouettes: bool = True
-    """the fused diff mask also holds the image silhouettes of the extracted 3D clusters"""
+    cluster_silhouettes: bool = False
+    """the fused diff mask also holds the image silhouettes of the extracted 3D clusters
+    (measured: recall +0.08, precision -0.18, F1 unchanged; off by default)"""
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
     voxel_m: float = 1.0

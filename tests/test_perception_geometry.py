@@ -100,3 +100,27 @@ def test_appearance_mask_flags_cells_whose_features_find_no_match():
     m = appearance_mask(t2, t1, matches, (120, 160), 0.5, cell_px=32)
     assert m[:40, :40].mean() > 0.9  # the unmatched corner
     assert m[60:, 60:].mean() == 0.0
+
+
+def test_hull_silhouette_covers_the_projected_box():
+    from perception.detect import hull_silhouettes
+    from perception_scenes import box_corners
+
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    box = box_corners(0.0, 0.0, 20.0, 20.0, 30.0)
+    m = hull_silhouettes([box], K, np.array([0.0, 0.0, 100.0]), R, (CAM.height, CAM.width))
+    # the roof (70 m away) spans 20 / 70 * f px; the footprint (100 m) is inside it
+    half = 10.0 / 70.0 * K[0, 0]
+    c = K[:2, 2]
+    assert m[int(c[1]), int(c[0])] and m[int(c[1] + 0.9 * half), int(c[0] - 0.9 * half)]
+    assert not m[int(c[1]), int(c[0] + 1.2 * half)]
+    assert abs(m.sum() - (2 * half) ** 2) < 0.1 * (2 * half) ** 2
+
+
+def test_detection_params_from_the_mission_config():
+    from mission.config import PerceptionConfig
+    from perception.config import DetectionParams
+
+    p = DetectionParams.from_config(PerceptionConfig(detect_scale=0.25, cluster_eps_m=4.0, recent_views=6))
+    assert p.detect_scale == 0.25 and p.cluster_eps_m == 4.0 and p.recent_views == 6
+    assert p.range_threshold_m == 2.5 and p.ratio == 0.8  # defaults kept
