@@ -71,12 +71,12 @@ def views_around(centre: np.ndarray, ground_z: float, height: float, spacing: fl
 
 
 def run_city(bundle_dir: Path, camera: CameraConfig, profile: str, height: float, spacing: float, tilt: float,
-             console: Console) -> dict:
+             console: Console, params=None) -> dict:
     bundle = load_bundle(bundle_dir)
     sim = SimulationConfig(realism_profile=profile)
     cam_sim = SimulatedCamera(bundle.t2, camera, get_profile(profile), sim)
     t0 = time.perf_counter()
-    cp = ChangePerception(bundle.t1, camera, None, t1_lighting=bundle.t1_lighting)
+    cp = ChangePerception(bundle.t1, camera, params, t1_lighting=bundle.t1_lighting)
     init_s = time.perf_counter() - t0
     r1 = cp.renderer
     r2 = Renderer(bundle.t2, "none")
@@ -137,9 +137,23 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, default=20.0)
     ap.add_argument("--tilt", type=float, default=0.0, help="add four oblique views at this tilt (0 = none)")
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="override perception.config.DetectionParams fields, e.g. ncc_threshold=0.5")
     args = ap.parse_args()
     console = Console()
     camera = CameraConfig(width=args.width, height=args.height)
+    from dataclasses import fields as dc_fields
+
+    from perception.config import DetectionParams
+
+    params = DetectionParams()
+    types = {f.name: type(getattr(params, f.name)) for f in dc_fields(DetectionParams)}
+    for kv in args.set:
+        key, _, value = kv.partition("=")
+        if key not in types:
+            raise SystemExit(f"--set {kv}: no DetectionParams field {key!r}")
+        cast = types[key]
+        setattr(params, key, (value.lower() in ("1", "true", "yes")) if cast is bool else (value if cast is type(None) else cast(value)))
     from mission.world.synth import synth_bundle
 
     all_frames, all_changes = [], []
@@ -149,7 +163,7 @@ def main() -> None:
             console.print(f"generating {d} ...")
             synth_bundle(d, size=args.size, n_changes=args.changes, seed=seed, quiet=True)
         console.print(f"[bold]{d.name}[/] profile {args.profile}, {args.width}x{args.height}")
-        out = run_city(d, camera, args.profile, args.altitude, args.spacing, args.tilt, console)
+        out = run_city(d, camera, args.profile, args.altitude, args.spacing, args.tilt, console, params)
         all_frames += out["frames"]
         all_changes += out["changes"]
 

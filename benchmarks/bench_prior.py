@@ -11,7 +11,14 @@ small random box-city generator below (blocks of boxes of varied height on a gro
 built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
-        [--spacing 3.0] [--no-lp]
+        [--spacing 3.0] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
+        [--scene 0.8=out/scenes/city-900]
+
+Each city is planned with ``--method`` (default 'fast', probe-station occlusion) and, in the
+same run, with ``--baseline`` (default 'exact', one ray per pair); the script prints the time
+ratio and the agreement of the two visibility matrices (identical entries, samples observable
+under one but not the other) and, for the fast plan, that every sample observable under its
+own visibility is covered.
 """
 
 from __future__ import annotations
@@ -75,7 +82,11 @@ def box_city(side: float, seed: int = 0) -> Mesh:
                 np.concatenate(objs).astype(np.int32), names)
 
 
-def city_mesh(area_km2: float, seed: int) -> tuple[Mesh, str]:
+def city_mesh(area_km2: float, seed: int, scenes: dict[float, str] | None = None) -> tuple[Mesh, str]:
+    if scenes and area_km2 in scenes:
+        from planning.scene import load_bundle
+
+        return load_bundle(Path(scenes[area_km2]), with_t2=False, with_changes=False).t1, scenes[area_km2]
     side = math.sqrt(area_km2) * 1000.0
     try:
         from mission.world.synth import synth_bundle  # type: ignore[attr-defined]
@@ -143,6 +154,37 @@ def realtime_step(mesh: Mesh, cfg, path) -> None:
     print(f"  delta({len(views)} views x {len(both)} hull + prior samples): {1000 * (t5 - t4):.0f} ms ({vis_b.nnz} pairs)")
 
 
+def agreement(a, b) -> dict[str, float]:
+    """Agreement of two ``(N, U)`` unit matrices: fraction of identical entries among the
+    union of their nonzeros, entries only in one, samples observable in one only."""
+    from scipy import sparse
+
+    a = sparse.csr_matrix(a, dtype=np.int16)
+    b = sparse.csr_matrix(b, dtype=np.int16)
+    union = (abs(a) + abs(b)).nnz
+    diff = (a != b).nnz
+    ab, bb = a.astype(bool), b.astype(bool)
+    oa, ob = np.diff(ab.indptr) > 0, np.diff(bb.indptr) > 0
+    return {"identical": 1.0 - diff / max(union, 1), "differing": diff, "only_base": (ab > bb).nnz,
+            "only_fast": (bb > ab).nnz, "obs_base_only": int((oa & ~ob).sum()), "obs_fast_only": int((ob & ~oa).sum())}
+
+
+def report(area, source, mesh, path, wall, label, args) -> float:
+    st, tm = path.stats, path.timings
+    print(f"  [{label}] samples {st['samples']} (observable {st['observable']}, covered {st['covered']}), "
+          f"candidate views {path.candidates} ({st['units_candidates']} units), visible pairs {st['visible_pairs']}")
+    print(f"  [{label}] chosen views {len(path.views)} ({st['units_kept']} units, {len(path.stop_positions)} stops), "
+          f"tour {path.length:.0f} m, queue pops {st['queue_pops']}")
+    print(f"  [{label}] time " + ", ".join(f"{k} {v:.2f}s" for k, v in tm.items() if k != "total") + f" | total {wall:.2f}s")
+    if not args.no_lp:
+        t1 = time.perf_counter()
+        bound, status = lp_bound(path.units, args.lp_time)
+        ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
+        print(f"  [{label}] LP lower bound {bound:.1f} units ({status}, {time.perf_counter() - t1:.1f}s): "
+              f"chosen / bound = {ratio:.3f}")
+    return wall
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.4, 0.8, 2.0], help="city areas in km^2")
@@ -151,41 +193,56 @@ def main() -> None:
     ap.add_argument("--no-lp", action="store_true", help="skip the LP lower bound")
     ap.add_argument("--lp-time", type=float, default=120.0, help="HiGHS time limit per city (s)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--method", choices=["fast", "culled", "exact"], default="fast")
+    ap.add_argument("--baseline", choices=["exact", "culled", "none"], default="exact")
+    ap.add_argument("--scene", nargs="*", default=[], metavar="KM2=DIR",
+                    help="use a scene bundle for a size, e.g. 0.8=out/scenes/city-900")
+    ap.add_argument("--no-realtime", action="store_true", help="skip the real-time step timing")
     args = ap.parse_args()
 
     from mission.config import load_config
     from planning.prior_path import plan_prior_path
+    from planning.visibility import PROBE_STATS
 
+    scenes = {float(k): v for k, v in (item.split("=", 1) for item in args.scene)}
     cfg = load_config()
     cfg.rig.kind = args.rig
     if args.spacing is not None:
         cfg.planning.sample_spacing_m = args.spacing
     print(f"rig {args.rig}, spacing {cfg.planning.sample_spacing_m} m, safe height {cfg.planning.safe_height_m} m, "
           f"prior radius {cfg.planning.prior_radius_m} m, camera {cfg.camera.width}x{cfg.camera.height} "
-          f"hfov {cfg.camera.hfov_deg} deg")
+          f"hfov {cfg.camera.hfov_deg} deg, method {args.method} vs baseline {args.baseline}")
     for area in args.sizes:
-        mesh, source = city_mesh(area, args.seed)
+        mesh, source = city_mesh(area, args.seed, scenes)
         if area == args.sizes[0]:  # warm-up: imports and first calls of open3d / OR-Tools, not timed
-            plan_prior_path(box_city(150.0, 1), cfg.planning, cfg.camera, cfg.rig)
+            plan_prior_path(box_city(150.0, 1), cfg.planning, cfg.camera, cfg.rig, visibility_method=args.method)
+        print(f"\n== {area:g} km^2 ({source}, {mesh.n_faces} faces)")
         t0 = time.perf_counter()
-        path = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig)
-        wall = time.perf_counter() - t0
-        st, tm = path.stats, path.timings
-        print(f"\n== {area:g} km^2 ({source}, {mesh.n_faces} faces, l_pad {path.l_pad:.1f} m)")
-        print(f"  samples {st['samples']} (observable {st['observable']}, covered {st['covered']}), "
-              f"candidate views {path.candidates} ({st['units_candidates']} units), visible pairs {st['visible_pairs']}")
-        print(f"  chosen views {len(path.views)} ({st['units_kept']} units, {len(path.stop_positions)} stops), "
-              f"tour {path.length:.0f} m, queue pops {st['queue_pops']}")
-        print("  time " + ", ".join(f"{k} {v:.2f}s" for k, v in tm.items() if k != "total") + f" | total {wall:.2f}s")
-        if not args.no_lp:
-            t1 = time.perf_counter()
-            bound, status = lp_bound(path.units, args.lp_time)
-            ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
-            print(f"  LP lower bound {bound:.1f} units ({status}, {time.perf_counter() - t1:.1f}s): "
-                  f"chosen / bound = {ratio:.3f}")
-        if area == args.sizes[0]:
+        path = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.method)
+        wall = report(area, source, mesh, path, time.perf_counter() - t0, args.method, args)
+        if args.method == "fast" and PROBE_STATS:
+            ps = PROBE_STATS
+            rays = ps["probe_rays"] + ps["undecided_rays"] + ps["recheck_rays"]
+            print(f"  [fast] rays {rays} of {ps['pairs']} pairs ({rays / max(ps['pairs'], 1):.3f}): probes "
+                  f"{ps['probe_rays']}, undecided {ps['undecided_rays']}, re-checked {ps['recheck_rays']}")
+        obs = np.asarray(path.units.sum(axis=1)).ravel() > 0
+        print(f"  [{args.method}] every observable sample covered: {bool(path.stats['covered'] == obs.sum())}")
+        if args.baseline != "none":
+            t0 = time.perf_counter()
+            base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline)
+            bwall = report(area, source, mesh, base, time.perf_counter() - t0, args.baseline, args)
+            ag = agreement(base.units, path.units)
+            vb, vf = base.timings["visibility"], path.timings["visibility"]
+            print(f"  {args.method} vs {args.baseline}: total {wall:.2f}s / {bwall:.2f}s = {wall / bwall:.3f}, "
+                  f"visibility {vf:.2f}s / {vb:.2f}s = {vf / vb:.3f} (x{vb / vf:.2f} faster)")
+            print(f"  agreement: {ag['identical']:.4f} of entries identical ({ag['differing']} differ: "
+                  f"{ag['only_base']} only {args.baseline}, {ag['only_fast']} only {args.method}); observable samples "
+                  f"only under {args.baseline} {ag['obs_base_only']}, only under {args.method} {ag['obs_fast_only']}; "
+                  f"chosen units {path.stats['units_kept']} vs {base.stats['units_kept']}")
+        if area == args.sizes[0] and not args.no_realtime:
             realtime_step(mesh, cfg, path)
         sys.stdout.flush()
+
 
 if __name__ == "__main__":
     main()

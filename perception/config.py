@@ -45,8 +45,8 @@ class DetectionParams:
     """ray-range comparison: |range(T1) - range(T2)| above this is a change"""
     # dense check (perception.geometry.photo_consistency)
     ncc_window: int = 7
-    ncc_threshold: float = 0.35
-    min_texture: float = 6.0
+    ncc_threshold: float = 0.5
+    min_texture: float = 4.0
     """grey-level std (0-255) below which a window is textureless (no photo-consistency vote)"""
     # appearance cue (perception.detect)
     cell_px: int = 32

@@ -204,7 +204,7 @@ class ChangePerception:
                               self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
                               icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
                               min_inliers=p.min_inliers)
-            except ValueError as exc:
+            except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
                 stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
                 timings["geometry"] += time.perf_counter() - t0
                 continue

@@ -47,7 +47,7 @@ from planning.sample import Samples, sample_mesh, sample_triangles
 from planning.scene import Mesh
 from planning.tour import closed_tour
 from planning.view import ViewSet
-from planning.visibility import (VisibilityParams, expand_slots, pairs_to_matrix, position_visibility, slot_counts,
+from planning.visibility import (METHODS, VisibilityParams, expand_slots, pairs_to_matrix, position_visibility, slot_counts,
                                  visibility_pairs)
 
 
@@ -244,10 +244,12 @@ def default_home(mesh: Mesh, spacing: float = 4.0) -> np.ndarray:
 
 def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, rig: RigConfig,
                     home: np.ndarray | None = None, pad_limit: float | None = None,
-                    on_stage: Callable[[str], None] | None = None) -> PriorPath:
+                    on_stage: Callable[[str], None] | None = None, visibility_method: str = "fast") -> PriorPath:
     """All stages from a T1 mesh: priors, samples, candidate views, visibility, removal, tour.
 
-    ``on_stage(name)`` is called as each stage starts (progress display)."""
+    ``on_stage(name)`` is called as each stage starts (progress display). ``visibility_method``:
+    'fast' (probe-station occlusion, ``planning.visibility.ProbeParams``), 'culled' or 'exact'
+    (one occlusion ray per pair; identical results)."""
     timings: dict[str, float] = {}
 
     def stage(name: str) -> float:
@@ -258,6 +260,8 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
     top = float(mesh.bounds[1, 2])
     if planning.safe_height_m <= top:
         raise ValueError(f"safe height {planning.safe_height_m} m is not above the scene's highest point ({top:.1f} m)")
+    if visibility_method not in METHODS:
+        raise ValueError(f"visibility_method must be one of {METHODS}, got {visibility_method!r}")
     t = stage("priors")
     prior = face_priors(mesh, planning.priors)
     timings["priors"] = time.perf_counter() - t
@@ -279,13 +283,15 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
     params = VisibilityParams.from_config(planning)
     if rig.kind == "five":
         # one column per position = station (views_at gives each station its own position)
-        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene)
+        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene,
+                                          method=visibility_method)
         units = slot_counts(mask)
         unit_of_view = np.empty(len(candidates), np.int64)
         valid = table >= 0
         unit_of_view[table[valid]] = np.nonzero(valid)[0]
     else:
-        si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, params, scene)
+        si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, params, scene,
+                                  method=visibility_method)
         units = pairs_to_matrix(si, vi, len(samples), len(candidates))
         unit_of_view = np.arange(len(candidates))
     timings["visibility"] = time.perf_counter() - t

@@ -107,8 +107,76 @@ def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: floa
     return box
 
 
+def _footprint_edges(views: ViewSet, camera: CameraConfig, zlo: float, zhi: float,
+                     params: VisibilityParams) -> tuple[np.ndarray, np.ndarray]:
+    """The frustum of each view cut by the slab z in [zlo, zhi], as the xy projection of its 12
+    edges: ``(V, 12, 2, 2)`` (edge, endpoint, xy), and ``(V,) bool`` where that polytope is exact
+    (all four corner rays go down and reach zlo within range, camera above zhi); elsewhere the
+    caller uses the conservative range box of ``_footprint_boxes``."""
+    cx, cy = camera.principal
+    m = params.margin_px
+    us = np.array([-0.5 + m, camera.width - 0.5 - m])
+    vs = np.array([-0.5 + m, camera.height - 0.5 - m])
+    uu, vv = np.meshgrid(us, vs)
+    d_cam = np.stack([(uu.ravel() - cx) / camera.focal_x, (vv.ravel() - cy) / camera.focal_y, np.ones(4)], axis=1)
+    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
+    dirs = np.einsum("vij,kj->vki", views.rotations, d_cam)  # (V, 4, 3)
+    c = views.positions
+    dz = dirs[:, :, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = (zhi - c[:, None, 2]) / dz
+        t_lo = (zlo - c[:, None, 2]) / dz
+    exact = ((dz < -1e-9) & (t_lo <= params.max_range)).all(axis=1) & (c[:, 2] > zhi)
+    r = params.max_range
+    p_hi = c[:, None, :2] + np.clip(np.nan_to_num(t_hi), 0, r)[:, :, None] * dirs[:, :, :2]
+    p_lo = c[:, None, :2] + np.clip(np.nan_to_num(t_lo), 0, r)[:, :, None] * dirs[:, :, :2]
+    ring = [(0, 1), (1, 3), (3, 2), (2, 0)]  # corner order of the meshgrid: (u0 v0) (u1 v0) (u0 v1) (u1 v1)
+    a = [p_hi[:, i] for i, _ in ring] + [p_lo[:, i] for i, _ in ring] + [p_hi[:, k] for k in range(4)]
+    b = [p_hi[:, j] for _, j in ring] + [p_lo[:, j] for _, j in ring] + [p_lo[:, k] for k in range(4)]
+    return np.stack([np.stack(a, axis=1), np.stack(b, axis=1)], axis=2), exact
+
+
+def _row_intervals(vbox: np.ndarray, edges: tuple[np.ndarray, np.ndarray], gviews: np.ndarray, seg_g: np.ndarray,
+                   y0: np.ndarray, y1: np.ndarray, margin: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """x interval ``(S,), (S,)`` of the union of the footprints of the views of group
+    ``seg_g[s]`` within the strip ``y0[s] <= y <= y1[s]`` (empty: x0 > x1). A convex polygon's
+    extent in a strip is reached on its boundary, so the extent of the clipped projected edges
+    of the frustum polytope is exact; views without an exact polytope use their box."""
+    seg, exact = edges
+    x0 = np.full(len(seg_g), np.inf)
+    x1 = np.full(len(seg_g), -np.inf)
+    for k in range(gviews.shape[1]):
+        v = gviews[seg_g, k]
+        has = np.flatnonzero(v >= 0)
+        if len(has) == 0:
+            continue
+        v = v[has]
+        ya, yb = y0[has, None], y1[has, None]
+        e = seg[v]  # (S', 12, 2, 2)
+        ax, ay, bx, by = e[:, :, 0, 0], e[:, :, 0, 1], e[:, :, 1, 0], e[:, :, 1, 1]
+        dy = by - ay
+        flat = np.abs(dy) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta, tb = (ya - ay) / dy, (yb - ay) / dy
+        tmin = np.where(flat, 0.0, np.maximum(0.0, np.minimum(ta, tb)))
+        tmax = np.where(flat, 1.0, np.minimum(1.0, np.maximum(ta, tb)))
+        ok = np.where(flat, (ay >= ya) & (ay <= yb), tmin <= tmax)
+        xa, xb = ax + tmin * (bx - ax), ax + tmax * (bx - ax)
+        ex0 = np.where(ok, np.minimum(xa, xb), np.inf).min(axis=1)
+        ex1 = np.where(ok, np.maximum(xa, xb), -np.inf).max(axis=1)
+        box = vbox[v]
+        inb = (box[:, 1] <= y1[has]) & (box[:, 3] >= y0[has])
+        bx0 = np.where(inb, box[:, 0], np.inf)
+        bx1 = np.where(inb, box[:, 2], -np.inf)
+        ex = exact[v]
+        x0[has] = np.minimum(x0[has], np.where(ex, ex0 - margin, bx0))
+        x1[has] = np.maximum(x1[has], np.where(ex, ex1 + margin, bx1))
+    return x0, x1
+
+
 def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
-                    params: VisibilityParams, scene, chunk_pairs: int):
+                    params: VisibilityParams, scene, chunk_pairs: int, cull_rows: bool = False,
+                    defer_occlusion: bool = False):
     """Generator over chunks: yields ``(gviews, samples (P,), groups (P,), inside (P, K))`` --
     each visible (sample, position) pair with which of the position's K view slots see it;
     ``gviews (G, K)`` maps slots to view indices (-1 padded)."""
@@ -146,8 +214,17 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     nrows_g = np.where(outside, 0, iy1 - iy0 + 1)
     seg_g = np.repeat(np.arange(ng), nrows_g)
     seg_y = iy0[seg_g] + (np.arange(len(seg_g)) - np.repeat(np.cumsum(nrows_g) - nrows_g, nrows_g))
-    seg_b = cell_start[seg_y * ncol + ix0[seg_g]]
-    seg_e = cell_start[seg_y * ncol + ix1[seg_g] + 1]
+    if cull_rows and len(seg_g):
+        sx0, sx1 = _row_intervals(vbox, _footprint_edges(views, camera, zlo, zhi, params), gviews, seg_g,
+                                  lo[1] + seg_y * cell, lo[1] + (seg_y + 1) * cell)
+        rx0 = np.clip(np.floor((sx0 - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
+        rx1 = np.clip(np.floor((sx1 - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
+        empty = ~(sx1 >= sx0) | (sx1 < lo[0]) | (sx0 > lo[0] + ext[0])
+        seg_b = cell_start[seg_y * ncol + rx0]
+        seg_e = np.where(empty, seg_b, cell_start[seg_y * ncol + rx1 + 1])
+    else:
+        seg_b = cell_start[seg_y * ncol + ix0[seg_g]]
+        seg_e = cell_start[seg_y * ncol + ix1[seg_g] + 1]
     seg_n = seg_e - seg_b
     per_group = np.bincount(seg_g, weights=seg_n, minlength=ng)
 
@@ -214,6 +291,9 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         if len(anyin) == 0:
             continue
         ps, pg, inside = ps[anyin], pg[anyin], inside[anyin]
+        if defer_occlusion:  # the caller casts (sorted sample index, group, slots, sorted -> input index)
+            yield gpos, ps, pg, inside, order, pts_s, nrm_s
+            continue
         if scene is not None:
             d = -np.stack([rx[anyin], ry[anyin], rz[anyin]], axis=1).astype(np.float32)
             occ = _occluded(scene, pts_s[ps], d, nrm_s[ps])
@@ -221,16 +301,139 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         yield gviews, order[ps], pg, inside
 
 
+#: ray counts of the last ``method="fast"`` call (pairs, probe_rays, undecided_rays, recheck_rays),
+#: a diagnostic for benchmarks/bench_prior.py only (not thread-safe, never read by the planner)
+PROBE_STATS: dict[str, int] = {}
+METHODS = ("exact", "culled", "fast")
+
+
+@dataclass(frozen=True)
+class ProbeParams:
+    """Probe-station occlusion (``method="fast"``): stations on a ``spacing`` m grid (one per
+    cell, the one nearest its centre) are probes and cast every ray; any other station takes,
+    for each sample, the occlusion of its ``k`` nearest probes (within ``2 spacing``) when at
+    least ``min_votes`` of them tested that sample and all agree, and casts its own ray
+    otherwise (the visibility boundary). Samples that the votes leave seen by fewer than
+    ``recheck_below`` stations get their voted-occluded pairs cast exactly, except where all
+    ``k`` probes voted."""
+
+    spacing: float = 40.0
+    k: int = 4
+    min_votes: int = 3
+    recheck_below: int = 1
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise ValueError(f"visibility method must be one of {METHODS}, got {method!r}")
+
+
+def _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
+    """``_visible_blocks`` for ``method``: 'exact' (box footprints, one ray per pair), 'culled'
+    (row-interval footprints, one ray per pair: the same result), 'fast' (row intervals and
+    probe-station occlusion)."""
+    _check_method(method)
+    if method == "exact" or scene is None:
+        yield from _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs, cull_rows=method != "exact")
+        return
+    if method == "culled":
+        yield from _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs, cull_rows=True)
+        return
+    yield from _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes or ProbeParams())
+
+
+def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes: ProbeParams):
+    """One block: frustum / range / incidence pairs of every chunk, then occlusion by probes."""
+    from scipy.spatial import cKDTree
+
+    ps_l, pg_l, in_l = [], [], []
+    gpos = order = pts_s = nrm_s = None
+    # small candidate chunks stay in cache; the rays are cast in chunks of chunk_pairs
+    for gpos, ps, pg, inside, order, pts_s, nrm_s in _visible_blocks(points, normals, views, camera, params, scene,
+                                                                     min(chunk_pairs, 300_000), cull_rows=True,
+                                                                     defer_occlusion=True):
+        ps_l.append(ps.astype(np.int32))
+        pg_l.append(pg.astype(np.int32))
+        in_l.append(inside)
+    if not ps_l:
+        return
+    gviews = _position_groups(views.positions)[1]
+    ps, pg, inside = np.concatenate(ps_l), np.concatenate(pg_l), np.concatenate(in_l)
+    del ps_l, pg_l, in_l
+    ng, n = len(gpos), len(order)
+    # probes: per grid cell the station nearest the cell centre
+    sp = float(probes.spacing)
+    cell = np.floor(gpos[:, :2] / sp)
+    dc = np.linalg.norm(gpos[:, :2] - (cell + 0.5) * sp, axis=1)
+    ck = (cell[:, 0] - cell[:, 0].min()) * 1e6 + (cell[:, 1] - cell[:, 1].min())
+    o = np.lexsort((dc, ck))
+    first = np.ones(ng, bool)
+    first[1:] = ck[o][1:] != ck[o][:-1]
+    probe = np.zeros(ng, bool)
+    probe[o[first]] = True
+    pid = np.full(ng, -1, np.int64)
+    pid[probe] = np.arange(int(probe.sum()))
+    kk = min(int(probes.k), int(probe.sum()))
+    dist, nb = cKDTree(gpos[probe, :2]).query(gpos[:, :2], k=kk)
+    nb = np.asarray(nb).reshape(ng, kk)
+    nb[np.asarray(dist).reshape(ng, kk) > 2.0 * sp] = -1
+    # dense table of probe results (-1 untested, 0 occluded, 1 visible), one row per probe
+    table = np.full((int(probe.sum()), n), -1, np.int8)
+    at_probe = probe[pg]
+    occ = np.zeros(len(ps), bool)
+    i = np.flatnonzero(at_probe)
+    occ[i] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, i, chunk_pairs)
+    table[pid[pg[i]], ps[i]] = (~occ[i]).astype(np.int8)
+    j = np.flatnonzero(~at_probe)
+    nvis = np.zeros(len(j), np.int8)
+    nocc = np.zeros(len(j), np.int8)
+    flat = table.reshape(-1)
+    psj = ps[j].astype(np.int64)
+    nbj = nb[pg[j]]  # (J, k) probe rows
+    for c in range(kk):
+        q = nbj[:, c]
+        val = flat[np.maximum(q, 0) * n + psj]
+        val[q < 0] = -1
+        nvis += val == 1
+        nocc += val == 0
+    decided = (nvis + nocc >= probes.min_votes) & ((nvis == 0) | (nocc == 0))
+    occ[j[decided]] = nocc[decided] > 0
+    cast = j[~decided]
+    occ[cast] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, cast, chunk_pairs)
+    # samples the votes leave with few observing stations: check their voted-occluded pairs exactly,
+    # so that no sample loses its coverage to a vote
+    seen = np.bincount(ps[~occ], minlength=n)
+    few = seen[ps[j]] < probes.recheck_below
+    again = j[decided & few & occ[j] & (nocc < kk)]  # a unanimous vote of all k probes stands
+    if len(again):
+        occ[again] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, again, chunk_pairs)
+    PROBE_STATS.clear()
+    PROBE_STATS.update(pairs=len(ps), probe_rays=len(i), undecided_rays=len(cast), recheck_rays=len(again))
+    keep = np.flatnonzero(~occ)
+    yield gviews, order[ps[keep]], pg[keep].astype(np.int64), inside[keep]
+
+
+def _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, idx, chunk: int) -> np.ndarray:
+    """Occlusion of the pairs ``idx`` (sorted sample ``ps``, group ``pg``), in chunks."""
+    out = np.zeros(len(idx), bool)
+    for a in range(0, len(idx), chunk):
+        sel = idx[a:a + chunk]
+        s = pts_s[ps[sel]]
+        out[a:a + chunk] = _occluded(scene, s, gpos[pg[sel]] - s, nrm_s[ps[sel]])
+    return out
+
+
 def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
                      params: VisibilityParams = VisibilityParams(), scene=None,
-                     chunk_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+                     chunk_pairs: int = 2_000_000, method: str = "exact",
+                     probes: ProbeParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All visible (sample, view) pairs: two ``(P,) int64`` arrays (sample index, view index).
 
     ``scene``: an open3d ``RaycastingScene`` of the occluders (``Mesh.raycasting_scene()``);
     ``None`` skips the occlusion test (conditions 1-3 only)."""
     out_s: list[np.ndarray] = [np.zeros(0, np.int64)]
     out_v: list[np.ndarray] = [np.zeros(0, np.int64)]
-    for gviews, ps, pg, inside in _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs):
+    for gviews, ps, pg, inside in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
         pi, ki = np.nonzero(inside)
         out_s.append(ps[pi])
         out_v.append(gviews[pg[pi], ki])
@@ -239,7 +442,8 @@ def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, ca
 
 def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
                         params: VisibilityParams = VisibilityParams(), scene=None,
-                        chunk_pairs: int = 2_000_000) -> tuple[sparse.csc_matrix, np.ndarray]:
+                        chunk_pairs: int = 2_000_000, method: str = "exact",
+                        probes: ProbeParams | None = None) -> tuple[sparse.csc_matrix, np.ndarray]:
     """Visibility per view *position* (the station of a five-camera rig).
 
     Returns ``mask (N, G)`` CSC whose entries are bit masks (``uint8``/``uint16``/...: bit k set
@@ -255,7 +459,7 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     dtype = np.uint8 if k <= 8 else np.uint16 if k <= 16 else np.uint32 if k <= 32 else np.uint64
     weights = (np.ones(1, dtype) << np.arange(k).astype(dtype)).astype(dtype)
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, dtype)]
-    for _, ps, pg, inside in _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs):
+    for _, ps, pg, inside in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
         rows.append(ps)
         cols.append(pg)
         vals.append(np.bitwise_or.reduce(np.where(inside, weights[None, :], 0).astype(dtype), axis=1))
@@ -320,9 +524,10 @@ def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def visibility_matrix(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
-                      params: VisibilityParams = VisibilityParams(), scene=None) -> sparse.csr_matrix:
+                      params: VisibilityParams = VisibilityParams(), scene=None, method: str = "exact",
+                      probes: ProbeParams | None = None) -> sparse.csr_matrix:
     """delta as a ``(N samples, V views)`` boolean CSR matrix (see ``visibility_pairs``)."""
-    si, vi = visibility_pairs(points, normals, views, camera, params, scene)
+    si, vi = visibility_pairs(points, normals, views, camera, params, scene, method=method, probes=probes)
     return pairs_to_matrix(si, vi, len(points), len(views))
 
 
