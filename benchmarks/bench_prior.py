@@ -225,6 +225,7 @@ def main() -> None:
             rays = ps["probe_rays"] + ps["undecided_rays"] + ps["recheck_rays"]
             print(f"  [fast] rays {rays} of {ps['pairs']} pairs ({rays / max(ps['pairs'], 1):.3f}): probes "
                   f"{ps['probe_rays']}, undecided {ps['undecided_rays']}, re-checked {ps['recheck_rays']}")
+            print("  [fast] visibility split: " + ", ".join(f"{k[2:]} {v:.2f}s" for k, v in ps.items() if k.startswith("t_")))
         obs = np.asarray(path.units.sum(axis=1)).ravel() > 0
         print(f"  [{args.method}] every observable sample covered: {bool(path.stats['covered'] == obs.sum())}")
         if args.baseline != "none":

@@ -174,6 +174,42 @@ def _row_intervals(vbox: np.ndarray, edges: tuple[np.ndarray, np.ndarray], gview
     return x0, x1
 
 
+def _direction_lut(rots: np.ndarray, bounds: tuple[float, float, float, float], half: float = 3.2,
+                   step: float = 0.01) -> tuple[np.ndarray, float, float, int]:
+    """Frustum membership of the K views of a station as a table over downward directions.
+
+    A direction (u, v, -1) (u = dx / -dz, v = dy / -dz of sample - camera) is in the frustum of
+    view k iff its camera coordinates (x, y, z) = R_k^T (u, v, -1) satisfy z > 0 and
+    a_u z <= x <= b_u z, a_v z <= y <= b_v z: a convex polygon in the (u, v) plane. The table
+    holds, per cell of ``step`` over [-half, half]^2, the bit mask of the views whose polygon
+    holds the cell, or 255 where that is not certain: the four corners of the cell disagree, or
+    the cell lies within two cells of a polygon vertex (a convex polygon that holds no corner
+    of a cell meets it only near one of its vertices). Returns ``(code (L*L,) uint8, lo, 1 /
+    step, L)``."""
+    au, bu, av, bv = bounds
+    nl = int(round(2 * half / step))
+    g = -half + step * np.arange(nl + 1)
+    uu, vv = np.meshgrid(g, g)  # corners, row = v
+    d = np.stack([uu, vv, -np.ones_like(uu)], axis=-1)
+    mask = np.zeros(uu.shape, np.uint8)
+    near = np.zeros((nl, nl), bool)
+    for k, r in enumerate(np.asarray(rots, dtype=np.float64)):
+        c = d @ r  # camera coordinates R^T d, as row vectors
+        x, y, z = c[..., 0], c[..., 1], c[..., 2]
+        ins = (z > 0) & (x >= au * z) & (x <= bu * z) & (y >= av * z) & (y <= bv * z)
+        mask |= (ins.astype(np.uint8) << np.uint8(k))
+        # polygon vertices: camera corner rays with a downward world direction
+        for cu in (au, bu):
+            for cv in (av, bv):
+                w = r @ np.array([cu, cv, 1.0])
+                if w[2] < -1e-9:
+                    iu, iv = int(np.floor((w[0] / -w[2] + half) / step)), int(np.floor((w[1] / -w[2] + half) / step))
+                    near[max(iv - 2, 0):iv + 3, max(iu - 2, 0):iu + 3] = True
+    a, b, c_, d_ = mask[:-1, :-1], mask[:-1, 1:], mask[1:, :-1], mask[1:, 1:]
+    code = np.where((a == b) & (a == c_) & (a == d_) & ~near, a, np.uint8(255)).astype(np.uint8)
+    return code.reshape(-1), float(-half), float(1.0 / step), nl
+
+
 def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
                     params: VisibilityParams, scene, chunk_pairs: int, cull_rows: bool = False,
                     defer_occlusion: bool = False):
@@ -248,6 +284,9 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     px, py, pz = (np.ascontiguousarray(pts_s[:, i] - o3[i], dtype=np.float32) for i in range(3))
     nx, ny, nz = (np.ascontiguousarray(nrm_s[:, i], dtype=np.float32) for i in range(3))
     gx, gy, gz = (np.ascontiguousarray(gpos[:, i] - o3[i], dtype=np.float32) for i in range(3))
+    lut = None
+    if cull_rows and k_slots <= 7 and (slot_rot >= 0).all() and (slot_rot == slot_rot[:1]).all():
+        lut = _direction_lut(urot[slot_rot[0]], (au, bu, av, bv))
     urot = urot.astype(np.float32)
 
     # chunks of whole groups, about chunk_pairs candidate pairs each
@@ -273,7 +312,28 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
             continue
         ps, pg, rx, ry, rz = ps[keep], pg[keep], rx[keep], ry[keep], rz[keep]
         inside = np.zeros((len(ps), k_slots), bool)
+        todo = None  # pairs for the per-view test below (None: all)
+        if lut is not None:
+            code, lo_uv, inv_h, nl = lut
+            down = rz < -1e-3
+            inv = np.where(down, np.float32(-1.0) / np.where(down, rz, np.float32(-1.0)), np.float32(0.0))
+            iu = np.floor((rx * inv - lo_uv) * inv_h)
+            iv = np.floor((ry * inv - lo_uv) * inv_h)
+            ok = down & (iu >= 0) & (iu < nl) & (iv >= 0) & (iv < nl)
+            c = np.full(len(ps), 255, np.uint8)
+            c[ok] = code[iv[ok].astype(np.int64) * nl + iu[ok].astype(np.int64)]
+            inside = (c[:, None] & (np.uint8(1) << np.arange(k_slots, dtype=np.uint8))[None, :]) != 0
+            todo = np.flatnonzero(c == 255)
+            inside[todo] = False
         for k in range(k_slots):
+            if todo is not None:  # LUT: uniform slots, exact test of the ambiguous pairs only
+                R = urot[slot_rot[0, k]]
+                x, y, z = rx[todo], ry[todo], rz[todo]
+                cx_ = x * R[0, 0] + y * R[1, 0] + z * R[2, 0]
+                cy_ = x * R[0, 1] + y * R[1, 1] + z * R[2, 1]
+                cz_ = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
+                inside[todo, k] = (cz_ > 1e-6) & (cx_ >= au * cz_) & (cx_ <= bu * cz_) & (cy_ >= av * cz_) & (cy_ <= bv * cz_)
+                continue
             rk = slot_rot[a:b, k]
             uniform = rk.min() == rk.max()
             rid = None if uniform else slot_rot[pg, k]
@@ -301,9 +361,9 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         yield gviews, order[ps], pg, inside
 
 
-#: ray counts of the last ``method="fast"`` call (pairs, probe_rays, undecided_rays, recheck_rays),
-#: a diagnostic for benchmarks/bench_prior.py only (not thread-safe, never read by the planner)
-PROBE_STATS: dict[str, int] = {}
+#: ray counts (pairs, probe_rays, undecided_rays, recheck_rays) and stage seconds (t_*) of the
+#: last ``method="fast"`` call: a diagnostic for benchmarks/bench_prior.py only (not thread-safe, never read by the planner)
+PROBE_STATS: dict[str, float] = {}
 METHODS = ("exact", "culled", "fast")
 
 
@@ -314,8 +374,8 @@ class ProbeParams:
     for each sample, the occlusion of its ``k`` nearest probes (within ``2 spacing``) when at
     least ``min_votes`` of them tested that sample and all agree, and casts its own ray
     otherwise (the visibility boundary). Samples that the votes leave seen by fewer than
-    ``recheck_below`` stations get their voted-occluded pairs cast exactly, except where all
-    ``k`` probes voted."""
+    ``recheck_below`` stations get their voted-occluded pairs cast exactly (with the default 1,
+    the samples observable under 'fast' are those observable under 'exact')."""
 
     spacing: float = 40.0
     k: int = 4
@@ -337,7 +397,8 @@ def _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, 
         yield from _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs, cull_rows=method != "exact")
         return
     if method == "culled":
-        yield from _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs, cull_rows=True)
+        yield from _visible_blocks(points, normals, views, camera, params, scene, min(chunk_pairs, 300_000),
+                                   cull_rows=True)
         return
     yield from _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes or ProbeParams())
 
@@ -345,6 +406,14 @@ def _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, 
 def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes: ProbeParams):
     """One block: frustum / range / incidence pairs of every chunk, then occlusion by probes."""
     from scipy.spatial import cKDTree
+
+    import time
+
+    clock = [time.perf_counter()]
+
+    def lap() -> float:
+        t, clock[0] = clock[0], time.perf_counter()
+        return clock[0] - t
 
     ps_l, pg_l, in_l = [], [], []
     gpos = order = pts_s = nrm_s = None
@@ -361,6 +430,7 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
     ps, pg, inside = np.concatenate(ps_l), np.concatenate(pg_l), np.concatenate(in_l)
     del ps_l, pg_l, in_l
     ng, n = len(gpos), len(order)
+    t_cand = lap()
     # probes: per grid cell the station nearest the cell centre
     sp = float(probes.spacing)
     cell = np.floor(gpos[:, :2] / sp)
@@ -373,42 +443,45 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
     probe[o[first]] = True
     pid = np.full(ng, -1, np.int64)
     pid[probe] = np.arange(int(probe.sum()))
-    kk = min(int(probes.k), int(probe.sum()))
+    kk = min(int(probes.k), int(probe.sum()), 15)
     dist, nb = cKDTree(gpos[probe, :2]).query(gpos[:, :2], k=kk)
     nb = np.asarray(nb).reshape(ng, kk)
     nb[np.asarray(dist).reshape(ng, kk) > 2.0 * sp] = -1
-    # dense table of probe results (-1 untested, 0 occluded, 1 visible), one row per probe
-    table = np.full((int(probe.sum()), n), -1, np.int8)
+    # dense table of probe results, one row per probe plus an empty row: 0 untested,
+    # 1 visible, 16 occluded, so that the sum of k <= 15 votes counts both
+    npr = int(probe.sum())
+    table = np.zeros((npr + 1) * n, np.uint8)
     at_probe = probe[pg]
     occ = np.zeros(len(ps), bool)
     i = np.flatnonzero(at_probe)
     occ[i] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, i, chunk_pairs)
-    table[pid[pg[i]], ps[i]] = (~occ[i]).astype(np.int8)
+    table[pid[pg[i]] * n + ps[i]] = np.where(occ[i], 16, 1).astype(np.uint8)
+    t_probe = lap()
     j = np.flatnonzero(~at_probe)
-    nvis = np.zeros(len(j), np.int8)
-    nocc = np.zeros(len(j), np.int8)
-    flat = table.reshape(-1)
+    rowoff = np.where(nb >= 0, nb, npr).astype(np.int64) * n  # (G, k) row offsets
     psj = ps[j].astype(np.int64)
-    nbj = nb[pg[j]]  # (J, k) probe rows
+    pgj = pg[j]
+    votes = np.zeros(len(j), np.uint8)
     for c in range(kk):
-        q = nbj[:, c]
-        val = flat[np.maximum(q, 0) * n + psj]
-        val[q < 0] = -1
-        nvis += val == 1
-        nocc += val == 0
+        votes += table[rowoff[pgj, c] + psj]
+    nvis, nocc = votes & 15, votes >> 4
     decided = (nvis + nocc >= probes.min_votes) & ((nvis == 0) | (nocc == 0))
     occ[j[decided]] = nocc[decided] > 0
     cast = j[~decided]
+    t_vote = lap()
     occ[cast] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, cast, chunk_pairs)
+    t_undecided = lap()
     # samples the votes leave with few observing stations: check their voted-occluded pairs exactly,
     # so that no sample loses its coverage to a vote
     seen = np.bincount(ps[~occ], minlength=n)
     few = seen[ps[j]] < probes.recheck_below
-    again = j[decided & few & occ[j] & (nocc < kk)]  # a unanimous vote of all k probes stands
+    again = j[decided & few & occ[j]]
     if len(again):
         occ[again] = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, again, chunk_pairs)
     PROBE_STATS.clear()
-    PROBE_STATS.update(pairs=len(ps), probe_rays=len(i), undecided_rays=len(cast), recheck_rays=len(again))
+    PROBE_STATS.update(pairs=len(ps), probe_rays=len(i), undecided_rays=len(cast), recheck_rays=len(again),
+                       t_candidates=t_cand, t_probe_rays=t_probe, t_votes=t_vote, t_undecided_rays=t_undecided,
+                       t_recheck_rays=lap())
     keep = np.flatnonzero(~occ)
     yield gviews, order[ps[keep]], pg[keep].astype(np.int64), inside[keep]
 
@@ -462,12 +535,18 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     for _, ps, pg, inside in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
         rows.append(ps)
         cols.append(pg)
-        vals.append(np.bitwise_or.reduce(np.where(inside, weights[None, :], 0).astype(dtype), axis=1))
+        if k <= 8:
+            vals.append(np.packbits(inside, axis=1, bitorder="little").reshape(-1).astype(dtype, copy=False))
+        else:
+            vals.append(np.bitwise_or.reduce(np.where(inside, weights[None, :], 0).astype(dtype), axis=1))
     # blocks arrive in position order: the CSC structure is the pairs themselves
     cols_a = np.concatenate(cols)
     rows_a = np.concatenate(rows)
     vals_a = np.concatenate(vals)
-    if len(cols_a) > 1 and (np.diff(cols_a) < 0).any():  # not expected; keep it correct anyway
+    # each block's positions are sorted; blocks arrive in position order (checked at the seams)
+    seams = np.cumsum([len(c) for c in cols])[:-1]
+    seams = seams[(seams > 0) & (seams < len(cols_a))]
+    if len(seams) and (cols_a[seams] < cols_a[seams - 1]).any():  # not expected; keep it correct anyway
         o = np.argsort(cols_a, kind="stable")
         cols_a, rows_a, vals_a = cols_a[o], rows_a[o], vals_a[o]
     indptr = np.zeros(len(table) + 1, np.int64)

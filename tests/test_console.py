@@ -150,7 +150,20 @@ def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, b
 
     page.wait_for_function("document.querySelector('#prior-path').getAttribute('points').split(' ').length === 4", timeout=10000)
     page.wait_for_selector("#layer-hulls polygon.hull[data-id='change_001']", state="attached", timeout=10000)
-    page.wait_for_function("(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').length >= 6", timeout=10000)
+    # telemetry is a lossy stream (zenoh drops puts under congestion): keep it flowing, as a
+    # vehicle does, until the page has drawn six flown points
+    deadline = time.time() + 20.0
+    k = 6
+    while time.time() < deadline:
+        n = page.evaluate("(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').filter(Boolean).length")
+        if n >= 6:
+            break
+        ctrl.publish_telemetry(state="flying", armed=True, in_air=True, position_enu=(-50.0 + 20 * k, -50.0, 100.0),
+                               heading_deg=90.0, battery_pct=76.0, gnss_fix="3d", gnss_sats=14, link_quality=0.97,
+                               mission_index=k, mission_count=12)
+        k += 1
+        time.sleep(0.2)
+    assert n >= 6, f"flown path has {n} points"
     page.wait_for_function("document.querySelector('#img-mask').naturalWidth === 128", timeout=10000)
     assert page.locator("#layer-footprints polygon").count() == 2
     assert page.locator("#site-image").get_attribute("href").startswith("data:image/png;base64,")

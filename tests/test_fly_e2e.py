@@ -55,7 +55,11 @@ def check_result_folder(out: Path, sim) -> dict:
         assert "stats" in meta and meta["seq"] == r["seq"] and meta["view_id"] == r["view_id"]
         assert np.linalg.norm(np.asarray(meta["planned_position"]) - np.asarray(pose["position_enu"])) < 6.0
     ups = records(out, "upload")
-    assert accepted_missions(sim) == len(ups)        # the vehicle only ever held missions the controller verified
+    # the vehicle only ever held missions the controller sent whole: each verified upload, plus
+    # at most one per attempt that reached the vehicle but whose confirmation was lost (it is
+    # then re-sent and verified; never a partial mission)
+    unconfirmed = [r for r in records(out, "upload_failed") if r.get("reason") == "unconfirmed"]
+    assert len(ups) <= accepted_missions(sim) <= len(ups) + len(unconfirmed)
     st = sim.state()
     assert st.landed and not st.armed and np.hypot(st.north_m, st.east_m) < 1.5
     path = json.loads((out / "path.geojson").read_text())

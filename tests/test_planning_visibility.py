@@ -60,7 +60,8 @@ def brute_force(points, normals, views, cam, params):
     return out
 
 
-def test_footprint_culling_matches_brute_force(box_bundle):
+@pytest.mark.parametrize("method", ["exact", "culled"])
+def test_footprint_culling_matches_brute_force(box_bundle, method):
     m = load_bundle(box_bundle).t1
     s = sample_mesh(m, np.zeros(m.n_faces), 4.0)
     rng = np.random.default_rng(0)
@@ -71,7 +72,7 @@ def test_footprint_culling_matches_brute_force(box_bundle):
                    np.ones(40))
     views = ViewSet.concat([v.subset(np.arange(0, len(v), 7)), free])
     params = VisibilityParams(max_range=170.0, max_incidence_deg=70.0, margin_px=20.0)
-    got = visibility_matrix(s.points, s.normals, views, CAM, params).toarray()
+    got = visibility_matrix(s.points, s.normals, views, CAM, params, method=method).toarray()
     ref = brute_force(s.points, s.normals, views, CAM, params)
     assert got.sum() > 1000
     assert np.array_equal(got, ref)
@@ -105,3 +106,67 @@ def test_position_masks_match_view_matrix(box_bundle):
     assert np.array_equal(counts, per_position) and counts.max() >= 2
     pick = np.array([7, 3, 12, len(v) - 1])
     assert (expand_slots(mask, table, pick) != full[:, pick]).nnz == 0
+
+
+def boxes_mesh(boxes, size: float = 200.0) -> Mesh:
+    """Ground square of side ``size`` and closed boxes ``(x0, y0, x1, y1, height)``."""
+    h = size / 2.0
+    verts = [np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], float)]
+    faces = [np.array([[0, 1, 2], [0, 2, 3]])]
+    bf = np.array([[4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    for i, (x0, y0, x1, y1, z) in enumerate(boxes):
+        verts.append(np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], float))
+        faces.append(bf + 4 + 8 * i)
+    v, f = np.vstack(verts), np.vstack(faces).astype(np.int32)
+    n = len(f)
+    labels = np.r_[np.zeros(2), np.full(n - 2, 6)].astype(np.int8)
+    return Mesh(v, f, labels, np.zeros(n, np.int32), np.full((len(v), 2), np.nan, np.float32), np.ones((len(v), 4), np.float32),
+                [Material("m", np.ones(4, np.float32))], np.r_[np.zeros(2), np.ones(n - 2)].astype(np.int32), ["terrain", "building"])
+
+
+def test_fast_visibility_agrees_with_exact():
+    from planning.visibility import PROBE_STATS, position_visibility
+
+    rng = np.random.default_rng(3)
+    boxes = []
+    for bx in range(-80, 80, 40):
+        for by in range(-80, 80, 40):
+            sx, sy = rng.uniform(10, 25, 2)
+            boxes.append((bx + 5, by + 5, bx + 5 + sx, by + 5 + sy, rng.uniform(8, 70)))
+    mesh = boxes_mesh(boxes)
+    s = sample_mesh(mesh, np.zeros(mesh.n_faces), 4.0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0, seed=0)
+    scene = mesh.raycasting_scene()
+    exact, table = position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="exact")
+    fast, table_f = position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="fast")
+    assert np.array_equal(table, table_f)
+    a, b = exact.tocsr(), fast.tocsr()
+    union = (a.astype(bool) + b.astype(bool)).nnz
+    identical = 1.0 - (a != b).nnz / union
+    assert union > 100_000 and identical >= 0.98, identical
+    # the probes really replaced rays, and the votes lose (almost) no observable sample
+    rays = PROBE_STATS["probe_rays"] + PROBE_STATS["undecided_rays"] + PROBE_STATS["recheck_rays"]
+    assert rays < 0.8 * PROBE_STATS["pairs"]
+    obs_a, obs_b = np.diff(a.indptr) > 0, np.diff(b.indptr) > 0
+    assert (obs_a & ~obs_b).sum() <= 0.01 * obs_a.sum() and not (obs_b & ~obs_a).any()
+
+
+def test_fast_visibility_keeps_samples_behind_a_wall_hidden():
+    from planning.visibility import position_visibility
+
+    mesh = boxes_mesh([(-1.0, -60.0, 1.0, 60.0, 60.0)])
+    gx, gy = np.meshgrid(np.arange(-60.0, -3.0, 3.0), np.arange(-45.0, 46.0, 3.0))
+    pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
+    v = candidate_views(np.vstack([pts, pts * [-1, 1, 1]]), 120.0, 15.0, 30.0, seed=1)
+    mask, table = position_visibility(pts, nrm, v, CAM, VisibilityParams(), mesh.raycasting_scene(), method="fast")
+    m = mask.tocoo()
+    stations = v.positions[table[:, 0]]
+    s, c = pts[m.row], stations[m.col]
+    # where the segment sample -> station crosses the wall's west face x = -1
+    t = (-1.0 - s[:, 0]) / (c[:, 0] - s[:, 0])
+    z = s[:, 2] + t * (c[:, 2] - s[:, 2])
+    y = s[:, 1] + t * (c[:, 1] - s[:, 1])
+    behind = (c[:, 0] > -1.0) & (z < 59.0) & (np.abs(y) < 59.0)
+    assert m.nnz > 1000 and (c[:, 0] > 5.0).any()  # stations east of the wall do see some samples
+    assert not behind.any()

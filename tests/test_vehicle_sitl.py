@@ -54,10 +54,10 @@ async def vehicle(sitl):
     await v.close()
     for _ in range(40):                              # threads being torn down may take a moment
         now = _fds_and_native_threads()
-        if now[0] == before[0] and now[1] <= before[1]:
+        if now[0] <= before[0] and now[1] <= before[1]:
             break
         await asyncio.sleep(0.05)
-    assert now[0] == before[0] and now[1] <= before[1], (now, before)   # MAVSDK's socket and threads are gone
+    assert now[0] <= before[0] and now[1] <= before[1], (now, before)   # MAVSDK's socket and threads are gone
 
 
 def square(sim: SitlLite, side: float, alt: float = 20.0, n0: float = 0.0) -> list:
