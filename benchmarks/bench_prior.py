@@ -14,10 +14,11 @@ built in memory as a ``planning.scene.Mesh``).
         [--spacing 3.0] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
         [--scene 0.8=out/scenes/city-900]
 
-Each city is planned with ``--method`` (default 'fast', probe-station occlusion) and, in the
-same run, with ``--baseline`` (default 'exact', one ray per pair); the script prints the time
+Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
+probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
+previous implementation: box footprints, per-view frustum tests); the script prints the time
 ratio and the agreement of the two visibility matrices (identical entries, samples observable
-under one but not the other) and, for the fast plan, that every sample observable under its
+under one but not the other) and that every sample observable under the method's
 own visibility is covered.
 """
 
@@ -193,7 +194,7 @@ def main() -> None:
     ap.add_argument("--no-lp", action="store_true", help="skip the LP lower bound")
     ap.add_argument("--lp-time", type=float, default=120.0, help="HiGHS time limit per city (s)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--method", choices=["fast", "culled", "exact"], default="fast")
+    ap.add_argument("--method", choices=["fast", "culled", "exact"], default="culled")
     ap.add_argument("--baseline", choices=["exact", "culled", "none"], default="exact")
     ap.add_argument("--scene", nargs="*", default=[], metavar="KM2=DIR",
                     help="use a scene bundle for a size, e.g. 0.8=out/scenes/city-900")

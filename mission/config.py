@@ -122,7 +122,11 @@ def format_validation_error(source: str, exc: ValidationError) -> str:
         key = ".".join(str(p) for p in err.get("loc", ())) or "<top level>"
         got = err.get("input")
         got_s = "" if isinstance(got, dict) else f" (got {got!r})"
-        lines.append(f"  {key}: expected {_expected(err)}{got_s}")
+        if err.get("type") == "extra_forbidden":
+            parent = key.rsplit(".", 1)[0] if "." in key else "the top level"
+            lines.append(f"  {key}: unknown key in {parent} (check the spelling; see field_configs/rehearsal.yaml)")
+        else:
+            lines.append(f"  {key}: expected {_expected(err)}{got_s}")
     return "\n".join(lines)
 
 

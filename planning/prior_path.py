@@ -244,12 +244,13 @@ def default_home(mesh: Mesh, spacing: float = 4.0) -> np.ndarray:
 
 def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, rig: RigConfig,
                     home: np.ndarray | None = None, pad_limit: float | None = None,
-                    on_stage: Callable[[str], None] | None = None, visibility_method: str = "fast") -> PriorPath:
+                    on_stage: Callable[[str], None] | None = None, visibility_method: str = "culled") -> PriorPath:
     """All stages from a T1 mesh: priors, samples, candidate views, visibility, removal, tour.
 
-    ``on_stage(name)`` is called as each stage starts (progress display). ``visibility_method``:
-    'fast' (probe-station occlusion, ``planning.visibility.ProbeParams``), 'culled' or 'exact'
-    (one occlusion ray per pair; identical results)."""
+    ``on_stage(name)`` is called as each stage starts (progress display). ``visibility_method``
+    (``planning.visibility.METHODS``): 'culled' (default) and 'exact' give the same matrix
+    ('culled' with tighter footprints and a direction table for the frustum test), 'fast' adds
+    probe-station occlusion (about 99.8 % identical entries, see docs/planning.md)."""
     timings: dict[str, float] = {}
 
     def stage(name: str) -> float:

@@ -359,7 +359,8 @@ def _face_property_labels(geom, path: Path, labels_spec: dict[str, Any]) -> np.n
     ply = geom.metadata.get("_ply_raw")
     if ply is not None and "face" in ply:
         data = ply["face"]["data"]
-        if "label" in data.dtype.names:
+        names = data.keys() if isinstance(data, dict) else (data.dtype.names or ())
+        if "label" in names:
             raw = np.asarray(data["label"]).reshape(-1)
     if raw is None and "label" in getattr(geom, "face_attributes", {}):
         raw = np.asarray(geom.face_attributes["label"]).reshape(-1)

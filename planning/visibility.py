@@ -19,7 +19,23 @@ for range and incidence once per position, then for the frustum of each view at 
 occlusion ray per surviving (sample, position) pair serves all views there. Work is chunked
 (``chunk_pairs`` candidate pairs at a time), each chunk one batched ray cast.
 
-Pure: arrays in, ``scipy.sparse.csr_matrix`` out.
+``method`` (every public entry point; ``METHODS``):
+  'exact'  the above: box footprints, per-view frustum tests (the reference).
+  'culled' the same matrix, less work: each footprint row is cut to the x interval of the
+           union of the views' frustum polygons in that strip (``_row_intervals``), candidate
+           chunks are small (300 k pairs, cache-sized), and where every position holds the same
+           rotations in each slot (prior-path stations) the frustum test is a look-up of the
+           pair's downward direction (u, v) = (dx, dy) / -dz in a table of view bit masks
+           (``_direction_lut``); pairs in table cells that a frustum edge may cross get the
+           exact test.
+  'fast'   'culled' plus probe-station occlusion (``ProbeParams``): rays are cast for the
+           stations on a 40 m grid; another station takes the unanimous vote of its 4 nearest
+           probes when at least 3 of them tested the sample, else casts; samples left unseen
+           by the votes are re-checked with rays, so every sample observable under 'exact' is
+           observable under 'fast'. About 99.8 % of the entries equal 'exact'.
+
+Pure: arrays in, ``scipy.sparse.csr_matrix`` out (``PROBE_STATS`` keeps diagnostics of the
+last 'fast' call for the benchmark).
 """
 
 from __future__ import annotations

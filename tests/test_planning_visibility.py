@@ -144,11 +144,23 @@ def test_fast_visibility_agrees_with_exact():
     union = (a.astype(bool) + b.astype(bool)).nnz
     identical = 1.0 - (a != b).nnz / union
     assert union > 100_000 and identical >= 0.98, identical
-    # the probes really replaced rays, and the votes lose (almost) no observable sample
+    # the probes really replaced rays, and the votes lose no observable sample (re-checked)
     rays = PROBE_STATS["probe_rays"] + PROBE_STATS["undecided_rays"] + PROBE_STATS["recheck_rays"]
     assert rays < 0.8 * PROBE_STATS["pairs"]
     obs_a, obs_b = np.diff(a.indptr) > 0, np.diff(b.indptr) > 0
-    assert (obs_a & ~obs_b).sum() <= 0.01 * obs_a.sum() and not (obs_b & ~obs_a).any()
+    assert not (obs_a & ~obs_b).any() and (obs_b & ~obs_a).sum() <= 0.001 * obs_a.sum()
+
+
+def test_culled_matches_exact_with_occlusion(box_bundle):
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 3.0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0, seed=2)
+    scene = m.raycasting_scene()
+    exact = visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="exact")
+    culled = visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="culled")
+    assert exact.nnz > 10_000 and (exact != culled).nnz == 0
+    with pytest.raises(ValueError, match="method"):
+        visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="quick")
 
 
 def test_fast_visibility_keeps_samples_behind_a_wall_hidden():

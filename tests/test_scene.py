@@ -35,3 +35,54 @@ def test_missing_and_corrupt_files(tmp_path, box_bundle):
         load_bundle(box_bundle)
     with pytest.raises(SceneError, match="not found"):
         load_bundle(tmp_path / "nope")
+
+
+def test_unknown_label_names_and_empty_scene(tmp_path, box_bundle):
+    import trimesh
+    import yaml
+
+    man = yaml.safe_load((box_bundle / "scene.yaml").read_text())
+    man["labels"] = {"from": "face_property", "ids": {0: "terrain", 1: "skyscraper"}}
+    (box_bundle / "scene.yaml").write_text(yaml.safe_dump(man))
+    with pytest.raises(SceneError, match="unknown label 'skyscraper'"):
+        load_bundle(box_bundle)
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=np.zeros((0, 3), int)).export(empty / "t1.ply")
+    (empty / "scene.yaml").write_text(yaml.safe_dump({"name": "e", "origin": {"lat": 0, "lon": 0}, "t1": "t1.ply"}))
+    with pytest.raises(SceneError, match="no faces"):
+        load_bundle(empty)
+
+
+def test_face_property_and_point_labels(tmp_path):
+    import trimesh
+    import yaml
+
+    root = tmp_path / "ply"
+    root.mkdir()
+    box = trimesh.creation.box((10, 10, 10))
+    labels = np.array([6] * 6 + [2] * 6)
+    ply = trimesh.exchange.ply.export_ply(box, encoding="ascii")
+    # append a per-face 'label' property to an ASCII PLY
+    head, body = ply.decode().split("end_header\n")
+    head = head.replace("property list uchar int vertex_indices", "property list uchar int vertex_indices\nproperty uchar label")
+    lines = body.strip().split("\n")
+    nv = len(box.vertices)
+    faces = [f"{ln} {labels[i]}" for i, ln in enumerate(lines[nv:])]
+    (root / "t1.ply").write_text(head + "end_header\n" + "\n".join(lines[:nv] + faces) + "\n")
+    man = {"name": "p", "origin": {"lat": 1, "lon": 2}, "t1": "t1.ply",
+           "labels": {"from": "face_property", "ids": {2: "water", 6: "building"}}}
+    (root / "scene.yaml").write_text(yaml.safe_dump(man))
+    m = load_bundle(root).t1
+    assert (m.face_labels == LABEL_ID["building"]).sum() == 6 and (m.face_labels == LABEL_ID["water"]).sum() == 6
+
+    # labelled points: every face takes the label of the points nearest to it
+    pts = np.concatenate([box.triangles_center, np.full((12, 1), 0.0)], axis=1)
+    pts[box.triangles_center[:, 2] > 4.9, 3] = 1  # top faces -> vegetation
+    np.savetxt(root / "labels.txt", pts)
+    man["labels"] = {"from": "points", "path": "labels.txt", "ids": {0: "terrain", 1: "vegetation"}}
+    (root / "scene.yaml").write_text(yaml.safe_dump(man))
+    m = load_bundle(root).t1
+    top = m.triangles.mean(axis=1)[:, 2] > 4.9
+    assert (m.face_labels[top] == LABEL_ID["vegetation"]).all() and (m.face_labels[~top] == LABEL_ID["terrain"]).all()
