@@ -101,6 +101,13 @@ class RevisitConfig(StrictModel):
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     console: ConsoleConfig = Field(default_factory=ConsoleConfig)
 
+    @property
+    def view_pad_limit(self) -> float:
+        """Largest padding margin l_pad for candidate views: every view stays 1 m inside the
+        geofence (scene footprint padded by ``vehicle.geofence_margin_m``). One rule for
+        ``plan``, ``rehearse`` and ``fly``, so all three plan the same prior path."""
+        return max(self.vehicle.geofence_margin_m - 1.0, 0.0)
+
 
 def _expected(err: dict[str, Any]) -> str:
     kind = err.get("type", "")

@@ -427,7 +427,7 @@ class MissionController:
         with self.console.status(f"planning the prior path on {self.bundle.name} ..."):
             # views stay inside the geofence: the padding is limited to its margin
             path = await self._core(lambda: plan_prior_path(self.bundle.t1, P, cam, rig, home=self.home,
-                                                            pad_limit=self.cfg.vehicle.geofence_margin_m))
+                                                            pad_limit=self.cfg.view_pad_limit))
         dt = time.perf_counter() - t0
         from mission.journal import atomic_write_bytes
 

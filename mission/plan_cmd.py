@@ -97,7 +97,7 @@ def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:
 
         try:
             path = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, home=home,
-                                   pad_limit=max(cfg.vehicle.geofence_margin_m - 1.0, 0.0), on_stage=on_stage)
+                                   pad_limit=cfg.view_pad_limit, on_stage=on_stage)
         except ValueError as exc:
             raise RevisitError(f"{scene_dir}: cannot plan a prior path: {exc}") from None
         log("planned", views=len(path.views), stops=len(path.stop_positions), candidates=path.candidates,

@@ -164,7 +164,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
             from planning.online import OnlineOptions
 
             # views stay inside the geofence: the padding margin is clipped to its margin
-            pad = cfg.vehicle.geofence_margin_m
+            pad = cfg.view_pad_limit
             prior_path = plan_prior_path(bundle.t1, P, cam, rig, home=home, pad_limit=pad)
             opts = options or OnlineOptions()
             if opts.pad_limit_m is None:
