@@ -12,7 +12,7 @@ built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
         [--spacing 3.0] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
-        [--scene 0.8=out/scenes/city-900]
+        [--scene 0.8=out/scenes/city-900] [--repeat 3]
 
 Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
 probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
@@ -199,6 +199,8 @@ def main() -> None:
     ap.add_argument("--scene", nargs="*", default=[], metavar="KM2=DIR",
                     help="use a scene bundle for a size, e.g. 0.8=out/scenes/city-900")
     ap.add_argument("--no-realtime", action="store_true", help="skip the real-time step timing")
+    ap.add_argument("--repeat", type=int, default=1, help="alternate method and baseline this many times; "
+                    "report the minimum time of each (the machine is shared)")
     args = ap.parse_args()
 
     from mission.config import load_config
@@ -218,9 +220,21 @@ def main() -> None:
         if area == args.sizes[0]:  # warm-up: imports and first calls of open3d / OR-Tools, not timed
             plan_prior_path(box_city(150.0, 1), cfg.planning, cfg.camera, cfg.rig, visibility_method=args.method)
         print(f"\n== {area:g} km^2 ({source}, {mesh.n_faces} faces)")
-        t0 = time.perf_counter()
-        path = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.method)
-        wall = report(area, source, mesh, path, time.perf_counter() - t0, args.method, args)
+        # method and baseline alternate --repeat times on the shared machine; the minimum counts
+        walls: dict[str, list[float]] = {args.method: [], args.baseline: []}
+        vis_t: dict[str, list[float]] = {args.method: [], args.baseline: []}
+        for rep in range(args.repeat):
+            for meth in [args.method] + ([args.baseline] if args.baseline != "none" and rep < args.repeat - 1 else []):
+                t0 = time.perf_counter()
+                p_ = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=meth)
+                walls[meth].append(time.perf_counter() - t0)
+                vis_t[meth].append(p_.timings["visibility"])
+        path = p_
+        if args.repeat > 1:
+            print(f"  [{args.method}] totals " + " ".join(f"{w:.2f}" for w in walls[args.method]) + " s, visibility "
+                  + " ".join(f"{w:.2f}" for w in vis_t[args.method]) + " s")
+        path.timings["visibility"] = min(vis_t[args.method])
+        wall = report(area, source, mesh, path, min(walls[args.method]), args.method, args)
         if args.method == "fast" and PROBE_STATS:
             ps = PROBE_STATS
             rays = ps["probe_rays"] + ps["undecided_rays"] + ps["recheck_rays"]
@@ -232,7 +246,13 @@ def main() -> None:
         if args.baseline != "none":
             t0 = time.perf_counter()
             base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline)
-            bwall = report(area, source, mesh, base, time.perf_counter() - t0, args.baseline, args)
+            walls[args.baseline].append(time.perf_counter() - t0)
+            vis_t[args.baseline].append(base.timings["visibility"])
+            if args.repeat > 1:
+                print(f"  [{args.baseline}] totals " + " ".join(f"{w:.2f}" for w in walls[args.baseline]) + " s, visibility "
+                      + " ".join(f"{w:.2f}" for w in vis_t[args.baseline]) + " s")
+            base.timings["visibility"] = min(vis_t[args.baseline])
+            bwall = report(area, source, mesh, base, min(walls[args.baseline]), args.baseline, args)
             ag = agreement(base.units, path.units)
             vb, vf = base.timings["visibility"], path.timings["visibility"]
             print(f"  {args.method} vs {args.baseline}: total {wall:.2f}s / {bwall:.2f}s = {wall / bwall:.3f}, "

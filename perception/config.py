@@ -48,6 +48,11 @@ class DetectionParams:
     ncc_threshold: float = 0.5
     min_texture: float = 4.0
     """grey-level std (0-255) below which a window is textureless (no photo-consistency vote)"""
+    dense_depth_tolerance_m: float = 1.5
+    """the dense check sweeps the warp over T1 depths within this of T1 and keeps the best
+    NCC: the refined absolute pose is uncertain by about a metre, and a common pose error
+    misregisters the warp by f B delta / Z^2 pixels, several on a tall roof near the
+    camera (measured: false 'change' on unchanged roofs); below range_threshold_m"""
     # appearance cue (perception.detect)
     cell_px: int = 32
     appearance: str = "near"

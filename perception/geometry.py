@@ -298,40 +298,81 @@ def _box(img: np.ndarray, k: int) -> np.ndarray:
 def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, depth_i: np.ndarray,
                       K: np.ndarray, pose_j: Pose, pose_i: Pose, window: int = 7, min_texture: float = 6.0,
                       visibility_m: float = 1.0, normal_j: np.ndarray | None = None,
-                      min_incidence_cos: float = 0.35) -> tuple[np.ndarray, np.ndarray]:
+                      min_incidence_cos: float = 0.35, depth_tolerance_m: float = 0.0,
+                      max_steps: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Dense T1-depth-guided check of capture ``j`` against capture ``i`` (same size grey
     images, T1 z-depth renders ``depth_j, depth_i`` at the refined poses, intrinsics ``K``
     of that size). Returns ``ncc (H, W) float32`` (NaN where there is no vote: outside
     image i, occluded in T1 from i, textureless, sky, or -- with the T1 ``normal_j (H, W, 3)``
     render -- a surface seen at a grazing angle from either capture, whose foreshortening
-    defeats a small window) and ``valid (H, W) bool``."""
-    X = backproject(depth_j, K, pose_j)
+    defeats a small window) and ``valid (H, W) bool``.
+
+    ``depth_tolerance_m``: the refined absolute pose is uncertain by about a metre (over
+    flat ground the alignment leaves height and scale about the ground weakly fixed), and
+    a common pose error ``delta`` misregisters the warp by about ``f B delta / Z^2`` pixels
+    (baseline ``B``, depth ``Z``): several pixels on a tall roof near the camera. The warp
+    is therefore swept over T1 depths within +-``depth_tolerance_m`` (steps of at most 1.5 px
+    of parallax, at most ``max_steps`` each side) and the best NCC kept: a pixel is
+    inconsistent only when no surface within the pose uncertainty of T1 explains both
+    images (a plane sweep restricted to T1's neighbourhood)."""
     h, w = gray_j.shape
-    xc = (X - pose_i.position.astype(np.float32)) @ pose_i.rotation.astype(np.float32)
-    z = xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mx = (K[0, 0] * xc[..., 0] / z + K[0, 2]).astype(np.float32)
-        my = (K[1, 1] * xc[..., 1] / z + K[1, 2]).astype(np.float32)
-    inside = np.isfinite(mx) & np.isfinite(my) & (z > 0) & (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-    mx = np.where(inside, mx, -10).astype(np.float32)
-    my = np.where(inside, my, -10).astype(np.float32)
-    zi = cv2.remap(np.where(np.isfinite(depth_i), depth_i, 1e6).astype(np.float32), mx, my, cv2.INTER_NEAREST)
+    a = gray_j.astype(np.float32)
+    ma = _box(a, window)
+    va = _box(a * a, window) - ma * ma
+    sa = np.sqrt(np.maximum(va, 0))
+    gi = gray_i.astype(np.float32)
+    di = np.where(np.isfinite(depth_i), depth_i, 1e6).astype(np.float32)
+    # a pixel of j at z-depth d lands at xc = A + d * B in camera i (one affine map per
+    # pixel: the sweep below re-projects without back-projecting again)
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    ray = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], axis=-1)
+    Ri = pose_i.rotation.astype(np.float32)
+    B = ray @ (Ri.T @ pose_j.rotation.astype(np.float32)).T
+    A = (Ri.T @ (pose_j.position - pose_i.position)).astype(np.float32)
+    fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
+
+    def project(dj):
+        d = np.where(np.isfinite(dj), dj, np.nan).astype(np.float32)
+        z = A[2] + d * B[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mx = fx * (A[0] + d * B[..., 0]) / z + cx
+            my = fy * (A[1] + d * B[..., 1]) / z + cy
+        inside = np.isfinite(mx) & np.isfinite(my) & (z > 0) & (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+        return z, np.where(inside, mx, -10).astype(np.float32), np.where(inside, my, -10).astype(np.float32), inside
+
+    def ncc_at(mx, my):
+        b = cv2.remap(gi, mx, my, cv2.INTER_LINEAR)
+        mb = _box(b, window)
+        vb = _box(b * b, window) - mb * mb
+        cov = _box(a * b, window) - ma * mb
+        sb = np.sqrt(np.maximum(vb, 0))
+        return np.where(np.minimum(sa, sb) > 1.0, cov / np.maximum(sa * sb, 1e-6), 0.0), sb
+
+    z, mx, my, inside = project(depth_j)
+    zi = cv2.remap(di, mx, my, cv2.INTER_NEAREST)
     visible = inside & (np.abs(zi - z) < visibility_m + 0.01 * np.abs(z))
     if normal_j is not None:
+        X = backproject(depth_j, K, pose_j)
         nj = normal_j.astype(np.float32)
         for c in (pose_j.position, pose_i.position):
             ray = c.astype(np.float32) - X
             ray /= np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-6)
             visible &= np.abs(np.einsum("hwc,hwc->hw", nj, ray)) >= min_incidence_cos
-    warped = cv2.remap(gray_i.astype(np.float32), mx, my, cv2.INTER_LINEAR)
-    a = gray_j.astype(np.float32)
-    b = warped
-    ma, mb = _box(a, window), _box(b, window)
-    va = _box(a * a, window) - ma * ma
-    vb = _box(b * b, window) - mb * mb
-    cov = _box(a * b, window) - ma * mb
-    sa, sb = np.sqrt(np.maximum(va, 0)), np.sqrt(np.maximum(vb, 0))
-    ncc = np.where(np.minimum(sa, sb) > 1.0, cov / np.maximum(sa * sb, 1e-6), 0.0)
+    ncc, sb = ncc_at(mx, my)
+    if depth_tolerance_m > 0 and visible.any():
+        # parallax of the tolerance (pixels in image i) sets the number of sweep steps
+        # (at most ~1.5 px of parallax per step: the NCC window absorbs less than that)
+        _, mx1, my1, in1 = project(depth_j + np.float32(depth_tolerance_m))
+        shift = np.hypot(mx1 - mx, my1 - my)[visible & in1]
+        steps = int(min(max_steps, np.ceil(np.percentile(shift, 95) / 1.5))) if len(shift) else 0
+        for k in range(1, steps + 1):
+            for sign in (-1.0, 1.0):
+                dk = np.maximum(depth_j + np.float32(sign * depth_tolerance_m * k / steps), 0.1)
+                _, mxk, myk, ink = project(dk)
+                nk, sbk = ncc_at(mxk, myk)
+                better = ink & (nk > ncc)
+                ncc = np.where(better, nk, ncc)
+                sb = np.where(better, sbk, sb)
     vis = cv2.erode(visible.astype(np.uint8), np.ones((window, window), np.uint8)) > 0
     valid = vis & ((sa > min_texture) | (sb > min_texture))
     return np.where(valid, ncc, np.nan).astype(np.float32), valid

@@ -246,7 +246,8 @@ class ChangePerception:
             Rr = pose.rotation @ B.rotation.T
             partner = Pose(pose.position + Rr @ (A.position - B.position), Rr @ A.rotation)
             ncc, _ = photo_consistency(gray, fr.gray, r1.depth, fr.record.depth, self.K_s, pose, partner,
-                                       window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal)
+                                       window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal,
+                                       depth_tolerance_m=p.dense_depth_tolerance_m)
             votes.append(ncc)
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)

@@ -416,7 +416,10 @@ def _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, 
         yield from _visible_blocks(points, normals, views, camera, params, scene, min(chunk_pairs, 300_000),
                                    cull_rows=True)
         return
-    yield from _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes or ProbeParams())
+    probes = probes or ProbeParams()
+    if not (probes.spacing > 0 and probes.k >= 1 and probes.min_votes >= 1):
+        raise ValueError(f"probe spacing, k and min_votes must be positive, got {probes}")
+    yield from _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes)
 
 
 def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, probes: ProbeParams):
@@ -466,7 +469,12 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
     # dense table of probe results, one row per probe plus an empty row: 0 untested,
     # 1 visible, 16 occluded, so that the sum of k <= 15 votes counts both
     npr = int(probe.sum())
-    table = np.zeros((npr + 1) * n, np.uint8)
+    if (npr + 1) * n > 3_000_000_000:  # the probe table would not fit: one ray per pair instead
+        occ = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, np.arange(len(ps)), chunk_pairs)
+        keep = np.flatnonzero(~occ)
+        yield gviews, order[ps[keep]], pg[keep].astype(np.int64), inside[keep]
+        return
+    table = np.zeros((npr + 1) * n, np.uint8)  # (probes + 1) x samples bytes
     at_probe = probe[pg]
     occ = np.zeros(len(ps), bool)
     i = np.flatnonzero(at_probe)

@@ -8,8 +8,8 @@ import numpy as np
 
 from perception.detect import appearance_mask
 from perception.features import Features
-from perception.geometry import (Pose, Similarity, align_to_mesh, ray_range_compare, relative_pose,
-                                 triangulate)
+from perception.geometry import (Pose, Similarity, align_to_mesh, photo_consistency, ray_range_compare,
+                                 relative_pose, triangulate)
 from perception.render import Renderer
 from planning.config import CameraConfig
 from planning.view import intrinsics_matrix, rotation_from_heading_tilt
@@ -124,3 +124,38 @@ def test_detection_params_from_the_mission_config():
     p = DetectionParams.from_config(PerceptionConfig(detect_scale=0.25, cluster_eps_m=4.0, recent_views=6))
     assert p.detect_scale == 0.25 and p.cluster_eps_m == 4.0 and p.recent_views == 6
     assert p.range_threshold_m == 2.5 and p.ratio == 0.8  # defaults kept
+
+
+def test_dense_check_tolerates_a_common_pose_error_but_not_a_change():
+    """Both captures' refined poses 1.2 m too low (the relative pose exact, as the essential
+    matrix gives it): without the depth sweep the warp through T1 misregisters by
+    f B delta / Z^2 px and an unchanged tall roof reads 'inconsistent'; with it the roof
+    and the ground agree while the added box (20 m above T1) still disagrees."""
+    from perception.features import to_gray
+
+    cam = CameraConfig(width=320, height=240)
+    k = intrinsics_matrix(cam)
+    t1 = box_mesh([(0, 0, 20, 20, 35)], size=140)
+    t2 = box_mesh([(0, 0, 20, 20, 35), (-28, 22, 16, 12, 20)], size=140)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-15.0, 5, 70]), R), Pose(np.array([15.0, 5, 70]), R)
+    world = Renderer(t2, "none")
+    ga, gb = (to_gray(world.render(cam, p.position, R).rgb, 1.0) for p in (a, b))
+    err = np.array([0.0, 0.0, -1.2])
+    ea, eb = Pose(a.position + err, R), Pose(b.position + err, R)
+    da, db = (Renderer(t1, "none").render(cam, p.position, R, with_rgb=False) for p in (ea, eb))
+    z1 = np.where(np.isfinite(da.depth), da.depth, 1e9)
+    roof = z1 < 38.0
+    z2 = world.render(cam, ea.position, R, with_rgb=False).depth
+    added = np.isfinite(z2) & (z2 < z1 - 5.0)
+    ground = ~roof & ~added
+    frac = {}
+    for tol in (0.0, 1.5):
+        ncc, valid = photo_consistency(ga, gb, da.depth, db.depth, k, ea, eb, min_texture=4.0, normal_j=da.normal,
+                                       depth_tolerance_m=tol)
+        bad = valid & (ncc < 0.5)
+        assert valid[roof].sum() > 5000 and valid[added].sum() > 1000
+        frac[tol] = {name: bad[m].sum() / valid[m].sum() for name, m in (("roof", roof), ("added", added), ("ground", ground))}
+    assert frac[0.0]["roof"] > 0.5 and frac[0.0]["ground"] > 0.2          # the misregistration
+    assert frac[1.5]["roof"] < 0.05 and frac[1.5]["ground"] < 0.05        # tolerated
+    assert frac[1.5]["added"] > 0.5                                       # the change is not
