@@ -346,7 +346,10 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
         vb = _box(b * b, window) - mb * mb
         cov = _box(a * b, window) - ma * mb
         sb = np.sqrt(np.maximum(vb, 0))
-        return np.where(np.minimum(sa, sb) > 1.0, cov / np.maximum(sa * sb, 1e-6), 0.0), sb
+        den = sa * sb
+        out = cov / np.maximum(den, 1e-6)
+        out[(sa <= 1.0) | (sb <= 1.0)] = 0.0
+        return out, sb
 
     z, mx, my, inside = project(depth_j)
     zi = cv2.remap(di, mx, my, cv2.INTER_NEAREST)
@@ -369,10 +372,8 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
             for sign in (-1.0, 1.0):
                 dk = np.maximum(depth_j + np.float32(sign * depth_tolerance_m * k / steps), 0.1)
                 _, mxk, myk, ink = project(dk)
-                nk, sbk = ncc_at(mxk, myk)
-                better = ink & (nk > ncc)
-                ncc = np.where(better, nk, ncc)
-                sb = np.where(better, sbk, sb)
+                nk, _ = ncc_at(mxk, myk)
+                np.fmax(ncc, np.where(ink, nk, -1.0), out=ncc)
     vis = cv2.erode(visible.astype(np.uint8), np.ones((window, window), np.uint8)) > 0
     valid = vis & ((sa > min_texture) | (sb > min_texture))
     return np.where(valid, ncc, np.nan).astype(np.float32), valid

@@ -100,6 +100,7 @@ class PlanningConfig(StrictModel):
     top_k: int = Field(10, ge=1, description="Sec. 6: K best candidates, then the one nearest the drone")
     phi: float = Field(0.3, gt=0, lt=1, description="Sec. 5: IoU threshold of the target merge rule")
     tsp_time_limit_s: float = Field(2.0, gt=0, description="OR-Tools guided local search time limit")
+    min_observers: int = Field(5, ge=1, description="prior path: samples seen by fewer candidate stations are not a hard coverage constraint (1 = strict)")
     seed: int = Field(0, description="seed of the Poisson-disk sampler")
     priors: PriorsConfig = Field(default_factory=PriorsConfig)
 

@@ -15,8 +15,13 @@ redundancy r(v) = -g(v). Repeatedly:
         samples and hence g of every view that sees them (picked up lazily at their next pop);
   (5)   repeat until the queue is empty: every remaining view is essential for coverage.
 Samples no candidate can see (hidden courtyards, faces under overhangs) are not constrained.
-We stop on coverage alone; the paper's 'or significantly reduce the overall changeability'
-is not used.
+The hard constraint covers the samples that at least ``planning.min_observers`` candidate
+stations observe (default 5). This is our reading of the paper's stop 'or further removal
+would ... significantly reduce the overall changeability': a sample that only one or two
+candidate positions glimpse (through a gap between buildings, under a canopy edge) would
+each pin a station of its own; on the demo scene full coverage of every such sample keeps
+184 of 417 stations, while min_observers = 5 keeps 59 and still covers 98.3 % of the
+observable samples (98.7 % prior-weighted). ``min_observers = 1`` is the strict rule.
 
 Rigs. 'gimbal': the unit of removal is a view and each chosen view is its own stop (the
 gimbal turns between views at one position; such stops are 0 m apart in the tour).
@@ -91,10 +96,12 @@ class PriorPath:
     units: sparse.spmatrix | None = None
 
 
-def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) -> RemovalResult:
+def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
+                   constrained: np.ndarray | None = None) -> RemovalResult:
     """Supplementary B greedy removal on a ``(N samples, U units)`` sparse matrix of observation
     counts (bool or int; a view or a station per column; no duplicate entries) with priors
-    ``q (N,)``."""
+    ``q (N,)``. ``constrained (N,) bool``: the samples whose coverage is a hard constraint
+    (default: all); the others still count in g (Eqs. 6-7) but may lose their last view."""
     a = units.tocsc() if sparse.issparse(units) else sparse.csc_matrix(units)
     n, u = a.shape
     q = np.asarray(q, dtype=np.float64)
@@ -108,6 +115,8 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
     f = np.where(cover > 0, w / np.maximum(cover, 1.0), 0.0)
     g0 = np.bincount(col, weights=data * f[indices], minlength=u)
     wd = data * w[indices]  # a_ij * omega * q_i, aligned with the column entries
+    hard = np.ones(n, bool) if constrained is None else np.asarray(constrained, bool).reshape(n)
+    hard_d = hard[indices]  # aligned with the column entries
     heap = list(zip(g0.tolist(), range(u)))
     heapq.heapify(heap)
     state = np.zeros(u, np.int8)  # 0 active, 1 removed, 2 kept for good
@@ -128,7 +137,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
             heapq.heappush(heap, (g_now, j))
             continue
         aj = data[lo:hi]
-        if (cj <= aj).any():
+        if ((cj <= aj) & hard_d[lo:hi]).any():
             state[j] = 2
             reverts += 1
             continue
@@ -137,9 +146,25 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0) ->
     return RemovalResult(state != 1, cover, pops, reverts)
 
 
+def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit_of_view: np.ndarray) -> np.ndarray:
+    """``(N,)`` number of distinct candidate *stations* (capture positions) that observe each
+    sample, whatever the unit of removal (a station for the five-camera rig, a view for the
+    gimbal)."""
+    a = sparse.csr_matrix(units, dtype=np.float64)
+    a.data[:] = 1.0
+    unit_of_view = np.asarray(unit_of_view, np.int64).reshape(-1)
+    station_of_unit = np.zeros(a.shape[1], np.int64)
+    station_of_unit[unit_of_view] = np.asarray(station_of_view, np.int64).reshape(-1)
+    _, st = np.unique(station_of_unit, return_inverse=True)
+    onehot = sparse.csr_matrix((np.ones(a.shape[1]), (np.arange(a.shape[1]), st.reshape(-1))),
+                               shape=(a.shape[1], int(st.max()) + 1 if a.shape[1] else 0))
+    m = (a @ onehot).tocsr()
+    return np.diff(m.indptr)
+
+
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
                     rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
-                    tsp_time_limit_s: float = 2.0) -> PriorPath:
+                    tsp_time_limit_s: float = 2.0, min_observers: int = 1) -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
     to units), then the tour. ``vis`` of the result is left empty (``plan_prior_path`` fills it)."""
@@ -151,7 +176,9 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
                          f"entries for {len(candidates)} views")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    res = greedy_removal(units, samples.prior, omega)
+    stations_seeing = observing_stations(units, candidates.station, unit_of_view)
+    constrained = stations_seeing >= max(int(min_observers), 1)
+    res = greedy_removal(units, samples.prior, omega, constrained)
     chosen = np.flatnonzero(res.keep[unit_of_view])
     timings["removal"] = time.perf_counter() - t0
 
@@ -177,6 +204,11 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
         "observable": int(observable.sum()),
         "covered": int((cov > 0).sum()),
         "coverage_of_observable": float((cov[observable] > 0).mean()) if observable.any() else 1.0,
+        "constrained": int(constrained.sum()),
+        "coverage_of_constrained": float((cov[constrained] > 0).mean()) if constrained.any() else 1.0,
+        "prior_weighted_coverage": float((samples.prior * (cov > 0))[observable].sum()
+                                         / max(samples.prior[observable].sum(), 1e-12)) if observable.any() else 1.0,
+        "min_observers": int(min_observers),
         "mean_views_per_sample_candidates": float(cand_cover[observable].mean()) if observable.any() else 0.0,
         "mean_views_per_sample_chosen": float(cov[observable].mean()) if observable.any() else 0.0,
         "units_candidates": int(units.shape[1]),
@@ -301,7 +333,7 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
         home = default_home(mesh)
     stage("removal")
     path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
-                           planning.omega, planning.tsp_time_limit_s)
+                           planning.omega, planning.tsp_time_limit_s, planning.min_observers)
     timings.update(path.timings)
     t = time.perf_counter()
     index = path.candidate_index

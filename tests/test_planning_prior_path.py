@@ -51,6 +51,7 @@ def test_prior_path_keeps_full_coverage_and_removes_views(box_bundle, rig):
     cfg = load_config()
     cfg.rig.kind = rig
     cfg.planning.sample_spacing_m = 4.0
+    cfg.planning.min_observers = 1  # the strict rule: every observable sample stays covered
     m = load_bundle(box_bundle).t1
     path = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
     st = path.stats
@@ -102,3 +103,34 @@ def test_default_home_is_open_ground(box_bundle):
     assert abs(home[2]) < 1e-3
     assert max(abs(home[0]), abs(home[1])) > 10.0 - 1e-6  # outside the building's footprint
     assert np.hypot(home[0], home[1]) < 20.0  # but next to the centre
+
+
+def test_greedy_removal_constrains_only_the_given_samples():
+    # sample 2 is seen only by view 1; unconstrained, view 1 may go
+    a = np.array([[1, 1], [1, 1], [0, 1]], bool)
+    strict = greedy_removal(sparse.csr_matrix(a), np.ones(3))
+    assert strict.keep.tolist() == [False, True]
+    loose = greedy_removal(sparse.csr_matrix(a), np.ones(3), constrained=np.array([True, True, False]))
+    assert loose.keep.sum() == 1 and (loose.cover[:2] > 0).all()
+
+
+@pytest.mark.parametrize("rig", ["five", "gimbal"])
+def test_min_observers_relaxes_only_fragile_samples(tmp_path, rig):
+    """Samples glimpsed by few candidate stations (a narrow gap between tall buildings) no
+    longer pin a station each; every sample that >= min_observers stations see stays covered."""
+    from conftest import write_box_bundle
+
+    boxes = [(-30.0, 0.0, 20.0, 40.0, 60.0), (-4.0, 0.0, 20.0, 40.0, 60.0), (30.0, 30.0, 12.0, 12.0, 20.0)]
+    m = load_bundle(write_box_bundle(tmp_path / "gap", boxes, size=160.0)).t1
+    cfg = load_config()
+    cfg.rig.kind = rig
+    cfg.planning.sample_spacing_m = 4.0
+    cfg.planning.min_observers = 1
+    strict = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
+    cfg.planning.min_observers = 5
+    loose = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
+    assert strict.stats["coverage_of_observable"] == 1.0
+    assert loose.stats["coverage_of_constrained"] == 1.0
+    assert loose.stats["constrained"] <= loose.stats["observable"]
+    assert len(loose.stop_positions) <= len(strict.stop_positions)
+    assert loose.stats["coverage_of_observable"] >= 0.9
