@@ -109,13 +109,22 @@ def geometry_mask(ncc_votes: list[np.ndarray], shape: tuple[int, int], ncc_thres
     return m, {"voted_fraction": float(voted.mean()), "inconsistent_fraction": float(inconsistent.mean())}
 
 
-def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, reach_px: int = 15) -> np.ndarray:
+def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, reach_px: int = 15,
+         consistent: np.ndarray | None = None) -> np.ndarray:
     """Geometry first: the fused mask is the geometric one plus appearance cells within
-    ``reach_px`` of it (appearance extends, never starts, a change region)."""
+    ``reach_px`` of it (appearance extends, never starts, a change region). ``consistent``
+    ``(h, w) bool``: pixels the dense check verified (two T2 captures agree through T1's
+    depth); the appearance cue never overrules them (its cells are coarse and the T1
+    render's light differs, so a cell next to a change would spill onto unchanged
+    neighbours: measured on the roof of an unchanged building beside an added one)."""
     if not appearance.any() or not geometry.any():
         return geometry & ~dont_care
     near = cv2.dilate(geometry.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach_px + 1,) * 2)) > 0
-    return (geometry | (appearance & near)) & ~dont_care
+    extend = appearance & near
+    if consistent is not None:
+        extend &= ~consistent
+        extend = cv2.morphologyEx(extend.astype(np.uint8), cv2.MORPH_OPEN, np.ones((5, 5), np.uint8)) > 0
+    return (geometry | extend) & ~dont_care
 
 
 def hull_silhouettes(hulls: list[np.ndarray], K: np.ndarray, position: np.ndarray, rotation: np.ndarray,

@@ -191,6 +191,10 @@ class ChangePerception:
         gray = to_gray(rgb, self.scale)
         timings["matching"] += time.perf_counter() - t0
         reported = Pose(pos, rot)
+        # FLANN's randomised trees and the robust estimators draw from OpenCV's RNG: seeded
+        # per frame, a frame's result does not depend on what ran before it (replays,
+        # rehearsal vs flight, tests)
+        cv2.setRNGSeed(int(frame.view_id) % 2_147_483_647)
         partners = self._partners(reported)
         best = None
         pairs = []
@@ -284,7 +288,11 @@ class ChangePerception:
             if near is not None:
                 amask &= near
             timings["matching"] += time.perf_counter() - t0
-        fused = fuse(gmask, amask, dont)
+        consistent = None
+        if votes:  # verified by the dense check in some partner: not a change
+            best = np.max(np.where(np.isfinite(np.stack(votes)), np.stack(votes), -np.inf), axis=0)
+            consistent = best >= p.ncc_threshold
+        fused = fuse(gmask, amask, dont, consistent=consistent)
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign)
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
