@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/revisit rehearse --out $(OUT)
+	$(VENV)/bin/revisit rehearse --config field_configs/demo.yaml --out $(OUT)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q -m "not px4" tests

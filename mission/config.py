@@ -103,10 +103,11 @@ class RevisitConfig(StrictModel):
 
     @property
     def view_pad_limit(self) -> float:
-        """Largest padding margin l_pad for candidate views: every view stays 1 m inside the
-        geofence (scene footprint padded by ``vehicle.geofence_margin_m``). One rule for
-        ``plan``, ``rehearse`` and ``fly``, so all three plan the same prior path."""
-        return max(self.vehicle.geofence_margin_m - 1.0, 0.0)
+        """Largest padding margin l_pad for candidate views: views stay within the geofence
+        (the scene footprint padded by ``vehicle.geofence_margin_m``; the safety envelope
+        checks every waypoint against it). One rule for ``plan``, ``rehearse`` and ``fly``, so
+        all three plan the same prior path."""
+        return max(self.vehicle.geofence_margin_m, 0.0)
 
 
 def _expected(err: dict[str, Any]) -> str:

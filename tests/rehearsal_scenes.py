@@ -66,5 +66,8 @@ def small_config(path: Path, width: int = 480, rig: str = "five", spacing: float
     cfg["camera"].update(width=width, height=width * 3 // 4)
     cfg["rig"]["kind"] = rig
     cfg["planning"]["sample_spacing_m"] = spacing
+    # the strict coverage rule: on these 160 m scenes seen from 70 m the relaxed default
+    # (min_observers 5) drops the only stations whose pairs overlap the changed building
+    cfg["planning"]["min_observers"] = 1
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return path

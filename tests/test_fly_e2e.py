@@ -74,7 +74,7 @@ async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
     from mission.rehearsal import run_rehearsal
 
     scene, cfg_path = tiny
-    n = 13                                  # the change is found at stop 11, explored, done
+    n = 18                                  # the change is found near stop 11, then explored
     async with harness(scene, cfg_path) as h:
         out = tmp_path / "flight"
         # a one-stop lookahead: the segment is refilled in flight every other stop
