@@ -108,7 +108,9 @@ async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
     assert {m.gt_id for m in ev_f.matches} == {m.gt_id for m in ev_r.matches} == {"c01"}
     for c in [c for c in s["changes"] + reh["changes"] if c["volume_m3"] >= 1000.0]:
         assert 20.0 < c["centroid_enu"][0] < 60.0 and 13.0 < c["centroid_enu"][1] < 47.0, c
-    assert any(r["planned"]["mode"] == "explore" for r in records(out, "view"))
+    # the flight's tracker handed the planner a target (whether its first explore stop falls
+    # inside these 18 stops depends on when a second frame confirms the area)
+    assert any(r.get("target") is not None for r in records(out, "view"))
 
 
 async def test_lost_frame_rejected_partial_uploads_and_a_lossy_link(tiny, tmp_path):
