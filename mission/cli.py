@@ -88,11 +88,12 @@ def rehearse(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="field config YAML"),
     out: Path = typer.Option(Path("out/rehearsal"), "--out", "-o", help="result folder"),
     method: str = typer.Option("revisit", "--method", help="revisit | rd2 | rd3 | full (baselines)"),
+    watch: bool = typer.Option(True, "--watch/--no-watch", help="publish on the config's Zenoh bus for `revisit console`"),
 ) -> None:
     """Fly the closed loop in the rehearsal world and write the result folder."""
     from mission.rehearsal import run_rehearsal
 
-    _run(run_rehearsal, scene_dir, config, out, method=method)
+    _run(run_rehearsal, scene_dir, config, out, method=method, watch=watch)
 
 
 @app.command()

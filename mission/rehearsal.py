@@ -118,7 +118,8 @@ def _demo_bundle() -> Path:
 
 
 def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method: str = "revisit",
-                  *, options=None, max_stops: int | None = None, quiet: bool = False, report: bool = True) -> dict:
+                  *, options=None, max_stops: int | None = None, quiet: bool = False, report: bool = True,
+                  watch: bool = False) -> dict:
     """Fly the closed loop in the rehearsal world; returns the written ``summary.json``.
 
     ``method``: revisit (prior path + online planner) | rd2 | rd3 (Region-Division grids)
@@ -185,6 +186,14 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     console.print(f"[bold]{method}[/]: {prior_views} planned views, planning {prior_time:.1f} s")
 
     # ---------------------------------------------------------------- fly
+    # watch: publish on the config's bus so `revisit console` can follow the rehearsal
+    from mission.rehearsal_feed import RehearsalFeed
+
+    feed = RehearsalFeed(cfg.bus, warn=console.print) if watch else None
+    if feed is not None and feed.enabled:
+        console.print(f"console feed on {cfg.bus.listen or cfg.bus.connect}: run `revisit console --config ...` to watch")
+        feed.site(Path(bundle.root))
+        feed.plan(prior_path.stop_positions if prior_path is not None else np.array([sp_.position for sp_ in plan_stops]))
     perception = ChangePerception(bundle.t1, cam, cfg.perception, t1_lighting=bundle.t1_lighting)
     tracker = TargetTracker(phi=P.phi)
     simcam = _camera_for(bundle, cfg)
@@ -211,6 +220,8 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         journal.record("target_done", target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4),
                        reason=ev.reason)
         tracker.finish_current()
+        if feed is not None:
+            feed.event(f"target {ev.target_id} explored ({ev.reason})", kind="decision")
         if planner is not None:
             planner.set_target(_target_arrays(tracker.current))
 
@@ -254,6 +265,9 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
                                  "timings": res.timings, "clusters": len(res.clusters)})
                     clusters_all.extend(res.clusters)
                 journal.write_frame(view_id, views_flown, jpeg, meta, None if res is None else res.diff_mask)
+                if feed is not None:
+                    feed.frame(view_id, views_flown, jpeg, sp.position, rot, cam, None,
+                               None if res is None else res.diff_mask, meta.get("stats", {}))
                 tracker.update(res.clusters if res is not None else [], sp.position)
                 view_id += 1
                 views_flown += 1
@@ -272,11 +286,21 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
             else:
                 journal.record("view", **rec)
             flown_stops.append(rec)
+            if feed is not None:
+                feed.stop(sp.position, _heading_of(rots[0]), i, progress.tasks[0].total)
+                if target is not None and (not feed.decisions or not feed.decisions[-1].startswith(f"stop {i}:")):
+                    feed.decisions.append(f"stop {i}: {sp.mode}, target {int(target.id)}")
+                feed.state([], target, tracker.done + tracker.queue,
+                           {"perception_frame": float(np.mean(frame_times)) if frame_times else 0.0,
+                            "nbv_step": float(rec.get("nbv_ms") or 0.0) / 1000.0})
             i += 1
             if i > progress.tasks[0].total:
                 progress.update(task, total=i + 1)
             progress.update(task, advance=1, info=f"views {views_flown}  targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
     vehicle.return_home()
+    if feed is not None:
+        feed.stop(home, 0.0, i, i, state="landed")
+        feed.close()
 
     # ---------------------------------------------------------------- results
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
