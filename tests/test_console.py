@@ -127,44 +127,51 @@ def test_live_page_shows_path_hull_and_pause_round_trip(live_console, browser, b
     page.goto(url)
     page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
 
-    ctrl.publish_site(site_from_bundle(box_bundle, image_px=256))  # T1 top view + footprints
+    site = site_from_bundle(box_bundle, image_px=256)  # T1 top view + footprints
     prior = [(-50.0, -50.0, 100.0), (50.0, -50.0, 100.0), (50.0, 50.0, 100.0), (-50.0, 50.0, 100.0)]
     box = _box_vertices(30, 25, 15, 10, 50)
-    ctrl.publish_planner_state(PlannerState(
+    state = PlannerState(
         prior_path=prior, planned_path=[(50.0, 50.0, 100.0), (30.0, 25.0, 80.0)],
         views=[ViewMsg(view_id=i, position_enu=p, flown=i < 2) for i, p in enumerate(prior)],
         hulls=[HullMsg(id="change_001", vertices=box.vertices.tolist(), faces=box.faces.tolist(), volume_m3=7500.0,
                        centroid_enu=(30, 25, 25))],
         target=HullMsg(id="change_001", vertices=box.vertices.tolist()),
         timings={"prior_planning": 1.9, "nbv_step": 0.031, "perception_frame": 0.42},
-        decisions=["view 3: change detected near (30, 25)", "next best view 7 chosen"]))
-    for k in range(6):
-        ctrl.publish_telemetry(state="flying", armed=True, in_air=True, position_enu=(-50.0 + 20 * k, -50.0, 100.0),
-                               heading_deg=90.0, battery_pct=76.0, gnss_fix="3d", gnss_sats=14, link_quality=0.97,
-                               mission_index=k, mission_count=12)
-        time.sleep(0.05)
-    ctrl.publish_frame(_frame(3, 17))
-    ctrl.publish_perception(3, 17, t1_render=_frame(3, 17).image(), diff_mask=np.eye(96, 128, dtype=bool),
-                            stats={"inliers": 212, "changed_share": 0.04})
-    ctrl.publish_event("capture view 3 ok", kind="capture")
+        decisions=["view 3: change detected near (30, 25)", "next best view 7 chosen"])
 
-    page.wait_for_function("document.querySelector('#prior-path').getAttribute('points').split(' ').length === 4", timeout=10000)
-    page.wait_for_selector("#layer-hulls polygon.hull[data-id='change_001']", state="attached", timeout=10000)
-    # telemetry is a lossy stream (zenoh drops puts under congestion): keep it flowing, as a
-    # vehicle does, until the page has drawn six flown points
-    deadline = time.time() + 20.0
-    k = 6
-    while time.time() < deadline:
-        n = page.evaluate("(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').filter(Boolean).length")
-        if n >= 6:
-            break
+    def publish_latest() -> None:
+        """What a controller keeps publishing: the site, its planner state, the latest frame."""
+        ctrl.publish_site(site)
+        ctrl.publish_planner_state(state)
+        ctrl.publish_frame(_frame(3, 17))
+        ctrl.publish_perception(3, 17, t1_render=_frame(3, 17).image(), diff_mask=np.eye(96, 128, dtype=bool),
+                                stats={"inliers": 212, "changed_share": 0.04})
+
+    ready_js = """(() => {
+        const pts = (id) => (document.querySelector(id)?.getAttribute('points') || '').split(' ').filter(Boolean).length;
+        return pts('#prior-path') === 4 && pts('#flown-path') >= 6
+            && !!document.querySelector("#layer-hulls polygon.hull[data-id='change_001']")
+            && document.querySelector('#img-mask').naturalWidth === 128
+            && document.querySelector('#img-frame').naturalWidth === 128
+            && document.querySelectorAll('#layer-footprints polygon').length === 2
+            && !!document.querySelector('#events li'); })()"""
+    # zenoh drops puts under congestion and a new subscription takes a moment to be routed:
+    # publish as a controller does (a lossy telemetry stream, the latest state again and
+    # again) until the page shows all of it
+    deadline = time.time() + 30.0
+    k = 0
+    ready = False
+    while time.time() < deadline and not ready:
+        if k % 5 == 0:
+            publish_latest()
+            ctrl.publish_event("capture view 3 ok", kind="capture")
         ctrl.publish_telemetry(state="flying", armed=True, in_air=True, position_enu=(-50.0 + 20 * k, -50.0, 100.0),
                                heading_deg=90.0, battery_pct=76.0, gnss_fix="3d", gnss_sats=14, link_quality=0.97,
                                mission_index=k, mission_count=12)
         k += 1
         time.sleep(0.2)
-    assert n >= 6, f"flown path has {n} points"
-    page.wait_for_function("document.querySelector('#img-mask').naturalWidth === 128", timeout=10000)
+        ready = page.evaluate(ready_js)
+    assert ready, "the page did not show the published site, plan, hull, frame and flown path"
     assert page.locator("#layer-footprints polygon").count() == 2
     assert page.locator("#site-image").get_attribute("href").startswith("data:image/png;base64,")
     assert page.locator("#vehicle").get_attribute("visibility") == "visible"
