@@ -99,3 +99,51 @@ async def test_console_pause_holds_the_emulator_during_a_real_flight(tmp_path: P
         assert st.landed and not st.armed and np.hypot(st.north_m, st.east_m) < 1.5
     assert s["end_reason"].startswith("operator abort")
     assert [r["command"] for r in records(out, "command")] == ["pause", "abort"]
+
+
+@pytest.mark.browser
+async def test_console_shows_the_path_and_a_hull_during_a_rehearsal(tmp_path: Path):
+    """`revisit rehearse` publishes the console topics: the page draws the prior path, the
+    flown path and the change target / hull that the rehearsal's perception finds."""
+    if not CHROMIUM.exists():
+        pytest.skip("Debian's chromium is not installed (make sysdeps installs it)")
+    import yaml
+    from playwright.async_api import async_playwright
+
+    from mission.bus import free_tcp_port
+    from mission.config import load_config
+    from mission.console.server import ConsoleServer
+    from mission.rehearsal import run_rehearsal
+
+    scene, cfg_path = tiny_scene(tmp_path / "scene"), tiny_config(tmp_path / "cfg.yaml")
+    cfg = yaml.safe_load(cfg_path.read_text())
+    cfg["bus"] = {"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_tcp_port()}"], "multicast_scouting": False}
+    cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    server = ConsoleServer(load_config(cfg_path), port=0)  # joins the rehearsal's listener
+    pw = browser = None
+    try:
+        url = await server.start()
+        pw = await async_playwright().start()
+        browser = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = await browser.new_page(viewport={"width": 1200, "height": 800})
+        await page.goto(url)
+        await page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
+        rehearsal = asyncio.create_task(asyncio.to_thread(
+            run_rehearsal, scene, cfg_path, tmp_path / "out", max_stops=24, quiet=True, report=False, watch=True))
+        await page.wait_for_function(
+            "(document.querySelector('#prior-path')?.getAttribute('points') || '').split(' ').filter(Boolean).length > 2",
+            timeout=60000)
+        await page.wait_for_function(
+            "(document.querySelector('#target')?.getAttribute('points') || '').length > 0"
+            " || document.querySelectorAll('#layer-hulls polygon.hull').length > 0", timeout=90000)
+        summary = await rehearsal
+        assert summary["views_flown"] > 0 and len(summary["changes"]) >= 1
+        flown = await page.evaluate(
+            "(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').filter(Boolean).length")
+        assert flown >= 2
+    finally:
+        if browser is not None:
+            await browser.close()
+        if pw is not None:
+            await pw.stop()
+        await server.stop()
