@@ -8,6 +8,7 @@ command; an *abort* from the page then brings the vehicle home, landed and disar
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +21,35 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
+@contextlib.asynccontextmanager
+async def console_page(server):
+    """Start ``server`` (a ``ConsoleServer``) and open its page in Debian's headless chromium
+    (Playwright, async); yields ``(page, errors)``; everything is closed afterwards."""
+    from playwright.async_api import async_playwright
+
+    pw = browser = None
+    try:
+        url = await server.start()
+        pw = await async_playwright().start()
+        browser = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        page = await browser.new_page(viewport={"width": 1200, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        await page.goto(url)
+        await page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
+        yield page, errors
+    finally:
+        if browser is not None:
+            await browser.close()
+        if pw is not None:
+            await pw.stop()
+        await server.stop()
+
+
 @pytest.mark.browser
 async def test_console_pause_holds_the_emulator_during_a_real_flight(tmp_path: Path):
     if not CHROMIUM.exists():
         pytest.skip("Debian's chromium is not installed (make sysdeps installs it)")
-    from playwright.async_api import async_playwright
 
     from mission.console.server import ConsoleServer
     from mission.controller import FlyOptions, fly_async
@@ -37,61 +62,47 @@ async def test_console_pause_holds_the_emulator_during_a_real_flight(tmp_path: P
                                                quiet=True))
         # the console reads the controller's own config: its listener becomes the console's endpoint
         server = ConsoleServer(h.cfg, port=0)
-        pw = browser = None
         try:
-            url = await server.start()
-            pw = await async_playwright().start()
-            browser = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-            page = await browser.new_page(viewport={"width": 1200, "height": 800})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            await page.goto(url)
-            await page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
-            # live telemetry from the real controller reaches the page; one view captured
-            await page.wait_for_selector("#st-state:text-is('flying')", timeout=30000)
-            await when(lambda: count_kind(out, "view") >= 1 or flight.done(), 30)
-            assert not flight.done(), "the flight ended before the operator paused it"
-            assert await page.locator("#bus-state").inner_text() == "bus connected"
-            st = h.sim.state()
-            assert st.armed and not st.landed and st.mode == "MISSION"
+            async with console_page(server) as (page, errors):
+                # live telemetry from the real controller reaches the page; one view captured
+                await page.wait_for_selector("#st-state:text-is('flying')", timeout=30000)
+                await when(lambda: count_kind(out, "view") >= 1 or flight.done(), 30)
+                assert not flight.done(), "the flight ended before the operator paused it"
+                assert await page.locator("#bus-state").inner_text() == "bus connected"
+                st = h.sim.state()
+                assert st.armed and not st.landed and st.mode == "MISSION"
 
-            # pause: confirm in the dialog, the controller's ack shows on the page
-            await page.click("button[data-cmd='pause']")
-            await page.wait_for_selector("#confirm[open]", timeout=5000)
-            await page.click("#confirm-ok")
-            await page.wait_for_selector("#ack.ok:has-text('pause: accepted')", timeout=10000)
-            assert "state paused" in await page.locator("#ack").inner_text()
-            # the emulator holds: HOLD mode, the mission no longer advances, the vehicle stays put
-            await when(lambda: h.sim.state().mode == "HOLD", 10)
-            held = h.sim.state()
-            views = count_kind(out, "view")
-            await asyncio.sleep(1.5)                  # 45 s of emulator time at x30
-            now = h.sim.state()
-            assert now.mode == "HOLD" and now.armed and not now.landed
-            assert now.mission_current == held.mission_current
-            assert np.hypot(now.north_m - held.north_m, now.east_m - held.east_m) < 1.0
-            # the stop under way may finish its view; no further stop is flown while paused
-            assert count_kind(out, "view") <= views + 1
-            await page.wait_for_selector("#st-state:text-is('paused')", timeout=10000)
-            # the result folder's log recorded the console's command
-            await when(lambda: count_kind(out, "command") >= 1, 5)
-            cmds = records(out, "command")
-            assert [c["command"] for c in cmds] == ["pause"] and cmds[0]["source"] == "console"
+                # pause: confirm in the dialog, the controller's ack shows on the page
+                await page.click("button[data-cmd='pause']")
+                await page.wait_for_selector("#confirm[open]", timeout=5000)
+                await page.click("#confirm-ok")
+                await page.wait_for_selector("#ack.ok:has-text('pause: accepted')", timeout=10000)
+                assert "state paused" in await page.locator("#ack").inner_text()
+                # the emulator holds: HOLD mode, the mission no longer advances, the vehicle stays put
+                await when(lambda: h.sim.state().mode == "HOLD", 10)
+                held = h.sim.state()
+                views = count_kind(out, "view")
+                await asyncio.sleep(1.5)                  # 45 s of emulator time at x30
+                now = h.sim.state()
+                assert now.mode == "HOLD" and now.armed and not now.landed
+                assert now.mission_current == held.mission_current
+                assert np.hypot(now.north_m - held.north_m, now.east_m - held.east_m) < 1.0
+                # the stop under way may finish its view; no further stop is flown while paused
+                assert count_kind(out, "view") <= views + 1
+                await page.wait_for_selector("#st-state:text-is('paused')", timeout=10000)
+                # the result folder's log recorded the console's command
+                await when(lambda: count_kind(out, "command") >= 1, 5)
+                cmds = records(out, "command")
+                assert [c["command"] for c in cmds] == ["pause"] and cmds[0]["source"] == "console"
 
-            # abort from the page: return to launch, the flight ends landed
-            await page.click("button[data-cmd='abort']")
-            await page.wait_for_selector("#confirm[open]", timeout=5000)
-            await page.click("#confirm-ok")
-            await page.wait_for_selector("#ack.ok:has-text('abort: accepted')", timeout=10000)
-            s = await asyncio.wait_for(flight, 45)
-            assert errors == []
-            await page.close()
+                # abort from the page: return to launch, the flight ends landed
+                await page.click("button[data-cmd='abort']")
+                await page.wait_for_selector("#confirm[open]", timeout=5000)
+                await page.click("#confirm-ok")
+                await page.wait_for_selector("#ack.ok:has-text('abort: accepted')", timeout=10000)
+                s = await asyncio.wait_for(flight, 45)
+                assert errors == []
         finally:
-            if browser is not None:
-                await browser.close()
-            if pw is not None:
-                await pw.stop()
-            await server.stop()
             if not flight.done():
                 flight.cancel()
                 await asyncio.gather(flight, return_exceptions=True)
@@ -108,7 +119,6 @@ async def test_console_shows_the_path_and_a_hull_during_a_rehearsal(tmp_path: Pa
     if not CHROMIUM.exists():
         pytest.skip("Debian's chromium is not installed (make sysdeps installs it)")
     import yaml
-    from playwright.async_api import async_playwright
 
     from mission.bus import free_tcp_port
     from mission.config import load_config
@@ -120,14 +130,7 @@ async def test_console_shows_the_path_and_a_hull_during_a_rehearsal(tmp_path: Pa
     cfg["bus"] = {"mode": "peer", "listen": [f"tcp/127.0.0.1:{free_tcp_port()}"], "multicast_scouting": False}
     cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     server = ConsoleServer(load_config(cfg_path), port=0)  # joins the rehearsal's listener
-    pw = browser = None
-    try:
-        url = await server.start()
-        pw = await async_playwright().start()
-        browser = await pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        page = await browser.new_page(viewport={"width": 1200, "height": 800})
-        await page.goto(url)
-        await page.wait_for_selector("#link-state:has-text('console connected')", timeout=10000)
+    async with console_page(server) as (page, errors):
         rehearsal = asyncio.create_task(asyncio.to_thread(
             run_rehearsal, scene, cfg_path, tmp_path / "out", max_stops=24, quiet=True, report=False, watch=True))
         await page.wait_for_function(
@@ -140,10 +143,4 @@ async def test_console_shows_the_path_and_a_hull_during_a_rehearsal(tmp_path: Pa
         assert summary["views_flown"] > 0 and len(summary["changes"]) >= 1
         flown = await page.evaluate(
             "(document.querySelector('#flown-path')?.getAttribute('points') || '').split(' ').filter(Boolean).length")
-        assert flown >= 2
-    finally:
-        if browser is not None:
-            await browser.close()
-        if pw is not None:
-            await pw.stop()
-        await server.stop()
+        assert flown >= 2 and errors == []
