@@ -94,9 +94,9 @@ def _position_groups(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return positions[first], table
 
 
-def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: float, params: VisibilityParams) -> np.ndarray:
-    """``(V, 4)`` xy boxes (xmin, ymin, xmax, ymax) holding every point of each frustum with
-    z in [zlo, zhi] within range."""
+def _corner_rays(views: ViewSet, camera: CameraConfig, params: VisibilityParams) -> np.ndarray:
+    """``(V, 4, 3)`` unit world directions of the rays through the four image corners (inset
+    by ``margin_px``) of each view."""
     cx, cy = camera.principal
     m = params.margin_px
     us = np.array([-0.5 + m, camera.width - 0.5 - m])
@@ -104,7 +104,13 @@ def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: floa
     uu, vv = np.meshgrid(us, vs)
     d_cam = np.stack([(uu.ravel() - cx) / camera.focal_x, (vv.ravel() - cy) / camera.focal_y, np.ones(4)], axis=1)
     d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
-    dirs = np.einsum("vij,kj->vki", views.rotations, d_cam)  # (V, 4, 3)
+    return np.einsum("vij,kj->vki", views.rotations, d_cam)
+
+
+def _footprint_boxes(views: ViewSet, camera: CameraConfig, zlo: float, zhi: float, params: VisibilityParams) -> np.ndarray:
+    """``(V, 4)`` xy boxes (xmin, ymin, xmax, ymax) holding every point of each frustum with
+    z in [zlo, zhi] within range."""
+    dirs = _corner_rays(views, camera, params)  # (V, 4, 3)
     c = views.positions
     r = params.max_range
     dz = dirs[:, :, 2]
@@ -129,14 +135,7 @@ def _footprint_edges(views: ViewSet, camera: CameraConfig, zlo: float, zhi: floa
     edges: ``(V, 12, 2, 2)`` (edge, endpoint, xy), and ``(V,) bool`` where that polytope is exact
     (all four corner rays go down and reach zlo within range, camera above zhi); elsewhere the
     caller uses the conservative range box of ``_footprint_boxes``."""
-    cx, cy = camera.principal
-    m = params.margin_px
-    us = np.array([-0.5 + m, camera.width - 0.5 - m])
-    vs = np.array([-0.5 + m, camera.height - 0.5 - m])
-    uu, vv = np.meshgrid(us, vs)
-    d_cam = np.stack([(uu.ravel() - cx) / camera.focal_x, (vv.ravel() - cy) / camera.focal_y, np.ones(4)], axis=1)
-    d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
-    dirs = np.einsum("vij,kj->vki", views.rotations, d_cam)  # (V, 4, 3)
+    dirs = _corner_rays(views, camera, params)  # (V, 4, 3)
     c = views.positions
     dz = dirs[:, :, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
