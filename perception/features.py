@@ -55,17 +55,7 @@ class SiftMatcher:
         self.flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
 
     def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features:
-        gray = to_gray(rgb, self.scale)
-        m = None
-        if mask is not None:
-            m = cv2.resize(mask.astype(np.uint8) * 255, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
-        kps, desc = self.sift.detectAndCompute(gray, m)
-        if desc is None or not kps:
-            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), rgb.shape[:2])
-        pts = np.array([k.pt for k in kps], dtype=np.float64)
-        # centre-of-pixel convention: full = (half + 0.5) / s - 0.5
-        pts = (pts + 0.5) / self.scale - 0.5
-        return Features(pts, desc.astype(np.float32), rgb.shape[:2])
+        return _detect_scaled(self.sift, rgb, mask, self.scale, np.zeros((0, 128), np.float32), np.float32)
 
     def detect_scaled(self, rgb_small: np.ndarray, full_shape: tuple[int, int], mask: np.ndarray | None = None) -> Features:
         """Detect on an image already at the detection scale (e.g. a T1 render made at
@@ -84,6 +74,22 @@ class SiftMatcher:
         return ratio_match(a.descriptors, b.descriptors, self.ratio, self.flann)
 
 
+def _detect_scaled(detector, rgb: np.ndarray, mask: np.ndarray | None, scale: float, empty: np.ndarray,
+                   dtype) -> Features:
+    """Run an OpenCV ``detector`` on ``rgb`` downscaled by ``scale`` (inside ``mask``, full
+    size); keypoints back in full-resolution pixels (centre-of-pixel convention:
+    full = (small + 0.5) / s - 0.5)."""
+    gray = to_gray(rgb, scale)
+    m = None
+    if mask is not None:
+        m = cv2.resize(mask.astype(np.uint8) * 255, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
+    kps, desc = detector.detectAndCompute(gray, m)
+    if desc is None or not kps:
+        return Features(np.zeros((0, 2)), empty, rgb.shape[:2])
+    pts = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / scale - 0.5
+    return Features(pts, desc.astype(dtype), rgb.shape[:2])
+
+
 class OrbMatcher:
     """OpenCV ORB at ``scale`` + brute-force Hamming kNN + ratio test + mutual check
     (faster, weaker than SIFT on weak texture)."""
@@ -95,15 +101,7 @@ class OrbMatcher:
         self.bf = cv2.BFMatcher(cv2.NORM_HAMMING)
 
     def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features:
-        gray = to_gray(rgb, self.scale)
-        m = None
-        if mask is not None:
-            m = cv2.resize(mask.astype(np.uint8) * 255, (gray.shape[1], gray.shape[0]), interpolation=cv2.INTER_NEAREST)
-        kps, desc = self.orb.detectAndCompute(gray, m)
-        if desc is None or not kps:
-            return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), rgb.shape[:2])
-        pts = (np.array([k.pt for k in kps], dtype=np.float64) + 0.5) / self.scale - 0.5
-        return Features(pts, desc, rgb.shape[:2])
+        return _detect_scaled(self.orb, rgb, mask, self.scale, np.zeros((0, 32), np.uint8), np.uint8)
 
     def match(self, a: Features, b: Features) -> np.ndarray:
         return ratio_match(a.descriptors, b.descriptors, self.ratio, self.bf)

@@ -252,12 +252,9 @@ def _float_as_int(v: float) -> int:
     return struct.unpack("<i", struct.pack("<f", v))[0]
 
 
-def test_lossy_link_drops_the_set_share(link):
-    sim, gcs = link
-    sim.set_loss(0.5)
-    time.sleep(0.1)
-    _drain(gcs)
-    t_end = time.monotonic() + 1.0
+def _count_messages(gcs, seconds: float) -> int:
+    """MAVLink messages the ground side receives in ``seconds``."""
+    t_end = time.monotonic() + seconds
     n = 0
     while time.monotonic() < t_end:
         try:
@@ -265,17 +262,19 @@ def test_lossy_link_drops_the_set_share(link):
             n += len(gcs.dec.parse_buffer(data) or [])
         except socket.timeout:
             pass
+    return n
+
+
+def test_lossy_link_drops_the_set_share(link):
+    sim, gcs = link
+    sim.set_loss(0.5)
+    time.sleep(0.1)
+    _drain(gcs)
+    n = _count_messages(gcs, 1.0)
     sim.set_loss(0.0)
     time.sleep(0.1)
     _drain(gcs)
-    t_end = time.monotonic() + 1.0
-    full = 0
-    while time.monotonic() < t_end:
-        try:
-            data, _ = gcs.sock.recvfrom(4096)
-            full += len(gcs.dec.parse_buffer(data) or [])
-        except socket.timeout:
-            pass
+    full = _count_messages(gcs, 1.0)
     assert 0.3 < n / full < 0.7, (n, full)
 
 
