@@ -52,7 +52,7 @@ async def vehicle(sitl):
     await v.wait_healthy(10)
     yield v
     await v.close()
-    for _ in range(40):                              # threads being torn down may take a moment
+    for _ in range(200):                             # threads being torn down may take a moment (10 s)
         now = _fds_and_native_threads()
         if now[0] <= before[0] and now[1] <= before[1]:
             break
