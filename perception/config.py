@@ -71,6 +71,16 @@ class DetectionParams:
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
     voxel_m: float = 1.0
+    vegetation_evidence: bool = False
+    """T1 vegetation inside a mask counts as removal evidence (off: trees differ with the
+    season and the wind and between a reconstruction and the world; measured on the demo
+    scene: the small false 'removed' areas were street trees)"""
+    roof_extent: bool = True
+    """a cluster with new structure takes the masks' extent at its roof height
+    (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
+    roof_reach_m: float = 12.0
+    refute_m: float = 2.5
+    """a T1 point in a mask with a T2 point agreeing with T1 within this is not a change"""
     min_view_support: int = 2
     """a change voxel must be seen changed in this many views (consistency across views)"""
 

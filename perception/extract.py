@@ -7,18 +7,26 @@ Revisit replaces DUSt3R with the known geometry:
 1. Candidate points per view ``k`` of the recent sequence (at most ``recent_views``):
    raised T1 surface points seen inside the diff mask ``D_k`` (back-projected T1 depth at
    the refined pose: the volume of a removed or lowered building; T1 ground inside a mask
-   lies under or behind an added structure and is left out) and the
-   triangulated T2 points the ray-range comparison classified as changed (roofs of added
-   or raised structure, the ground uncovered by a removed one).
+   lies under or behind an added structure and is left out, except over dug T2 points,
+   where it is the top of an excavation; T1 vegetation is no evidence: trees differ with
+   season and wind) and the triangulated T2 points the ray-range comparison classified
+   as changed (roofs of added or raised structure, the ground uncovered by a removed one).
+   T2 refutes T1: a T1 point with a triangulated T2 point agreeing with T1 within
+   ``refute_m`` is still there (a view's occlusion artefact or a mask's spill).
 2. Consistency across views (space carving over voxels of ``voxel_m``): a voxel is kept
    when, of the views that see it (inside the image, not hidden behind T1), at least
    ``min_view_support`` vote and at least 60 % of the votes fall inside the masks.
-3. DBSCAN (open3d, ``cluster_eps_m``), then each cluster is filled down to the ground
-   (a T1 terrain height model): a raised building's volume is the whole building, a
-   removed one reaches down to the uncovered ground.
-4. Clusters closer than ``merge_distance_m`` or stacked in plan view are merged; a cluster touching a T1
-   building is completed with that building (``BuildingObjects``: the change volume of a
-   raised, extended or removed building is the whole building); clusters with fewer than
+3. DBSCAN (open3d, ``cluster_eps_m``); clusters closer than ``merge_distance_m`` or
+   stacked in plan view are merged. A cluster with new structure takes the masks' extent
+   at its roof height (``roof_plane_points``, checked by the same consistency): sparse
+   T2 points fix a roof's height but cover part of a weakly textured roof, the masks
+   cover all of it. Uncovered ground at ground level is dropped (no volume). Each cluster
+   is filled down to the ground (a T1 terrain height model): a raised building's volume
+   is the whole building, a removed one reaches down to the uncovered ground.
+4. A cluster is completed with a T1 building it involves (``BuildingObjects.touching``:
+   new structure attached to it, or the cluster covers part of its roof; a mask spilling
+   onto a neighbour's facade does not): the change volume of a raised, extended or
+   removed building is the whole building. Clusters with fewer than
    ``min_cluster_points`` points or a hull volume under ``min_change_volume_m3`` dropped.
 
 ``ChangeCluster.kind``: 'added' when triangulated T2 structure above T1 dominates,
@@ -27,21 +35,27 @@ Revisit replaces DUSt3R with the known geometry:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from perception.geometry import Pose, backproject
+from planning.config import LABEL_ID
+
+VEGETATION = LABEL_ID["vegetation"]
 
 
 @dataclass
 class ChangeCluster:
     """A candidate change target: ``points (N, 3)`` ENU, ``kind`` 'added' | 'removed' |
-    'mixed', ``volume`` of the convex hull (m^3)."""
+    'mixed', ``volume`` of the convex hull (m^3); ``evidence``: point counts by source
+    (``t1_raised``, ``t2_added``, ``t2_dug``), ``points`` before completion and the T1
+    building objects it was completed with (``completed``), for the log."""
 
     points: np.ndarray
     kind: str
     volume: float = 0.0
+    evidence: dict = field(default_factory=dict)
 
     @property
     def centroid(self) -> np.ndarray:
@@ -53,7 +67,9 @@ class ViewRecord:
     """What extraction keeps of one processed frame (all at the detection scale):
     ``pose`` refined, ``K (3, 3)``, ``mask (h, w) bool`` fused diff mask, ``depth (h, w)``
     T1 z-depth at ``pose``, ``t2_changed (N, 3)`` triangulated T2 points classified changed
-    with ``t2_sign (N,)`` +1 in front of T1 (added) / -1 behind (removed)."""
+    with ``t2_sign (N,)`` +1 in front of T1 (added) / -1 behind (removed), ``t2_same (M, 3)``
+    triangulated T2 points that agree with T1 (the T1 surface is still there), ``label
+    (h, w)`` the T1 label render (-1 sky) or None."""
 
     view_id: int
     pose: Pose
@@ -62,6 +78,8 @@ class ViewRecord:
     depth: np.ndarray
     t2_changed: np.ndarray
     t2_sign: np.ndarray
+    t2_same: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    label: np.ndarray | None = None
 
 
 class GroundModel:
@@ -121,8 +139,18 @@ class BuildingObjects:
         self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
-    def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02) -> list[int]:
-        """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch."""
+    def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
+                 new_structure: np.ndarray | None = None, min_coverage: float = 0.1) -> list[int]:
+        """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
+        that the change involves as a whole: either new structure (``new_structure``,
+        T2 points above T1: an extension or a raise) touches it with 5 points, or the
+        cluster covers at least ``min_coverage`` of the object's roof (its points within
+        1.5 m of its top, within ``contact_m``): a removed or raised building's old roof
+        is inside every view's mask, while a mask that spills from a change onto a
+        neighbour's facade touches the neighbour without reaching its roof (measured on
+        the demo scene: the facade beside a removed building)."""
+        from scipy.spatial import cKDTree
+
         if self.tree is None or not len(cluster):
             return []
         d, idx = self.tree.query(cluster, k=1, distance_upper_bound=contact_m)
@@ -130,7 +158,26 @@ class BuildingObjects:
         if not hit.any():
             return []
         g, n = np.unique(self.group[idx[hit]], return_counts=True)
-        return [int(a) for a, c in zip(g, n) if c >= max(5, min_fraction * len(cluster))]
+        out = []
+        new_hit = set()
+        if new_structure is not None and len(new_structure):
+            dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
+            gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
+            new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
+        ctree = None
+        for a, c in zip(g, n):
+            if c < max(5, min_fraction * len(cluster)):
+                continue
+            if int(a) not in new_hit:
+                if ctree is None:
+                    ctree = cKDTree(cluster)
+                pts = self.points_of(int(a))
+                pts = pts[pts[:, 2] >= pts[:, 2].max() - 1.5]  # its roof
+                dd, _ = ctree.query(pts, k=1, distance_upper_bound=contact_m)
+                if np.isfinite(dd).mean() < min_coverage:
+                    continue
+            out.append(int(a))
+        return out
 
     def points_of(self, group: int) -> np.ndarray:
         return self.points[self.group == group]
@@ -242,24 +289,60 @@ def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.
     return list(out.values())
 
 
+def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarray, reach_m: float,
+                      stride: int = 2, clearance_m: float = 2.5) -> np.ndarray:
+    """Mask pixels of ``views`` back-projected onto the horizontal plane ``z = height``
+    (the top of a new or raised structure, from its triangulated roof points), where the
+    plane lies at least ``clearance_m`` in front of T1 along the pixel's ray (not on an
+    existing roof of that height), kept within ``reach_m`` (plan view) of ``near_xy (N, 2)``. The sparse T2 points give a roof's height but only part of its
+    extent on weak texture; the masks give its extent."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    tree = cKDTree(near_xy)
+    for rec in views:
+        if not rec.mask.any():
+            continue
+        vv, uu = np.nonzero(rec.mask[::stride, ::stride])
+        uu, vv = uu * stride, vv * stride
+        rays = np.stack([(uu - rec.K[0, 2]) / rec.K[0, 0], (vv - rec.K[1, 2]) / rec.K[1, 1], np.ones(len(uu))], 1)
+        d = rays @ rec.pose.rotation.T  # world direction per unit camera z
+        ok = d[:, 2] < -1e-6
+        t = np.where(ok, (height - rec.pose.position[2]) / np.where(ok, d[:, 2], -1.0), -1.0)
+        depth = rec.depth[vv, uu]
+        ok &= (t > 0) & (t < np.where(np.isfinite(depth), depth, np.inf) - clearance_m)
+        X = rec.pose.position + t[ok, None] * d[ok]
+        if len(X):
+            dist, _ = tree.query(X[:, :2], k=1, distance_upper_bound=reach_m)
+            out.append(X[np.isfinite(dist)])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
 def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride: int = 2,
                     buildings: BuildingObjects | None = None) -> list[ChangeCluster]:
     """Candidate change targets from ``views`` (the recent sequence, newest last); see the
     module docstring. ``params`` is a ``perception.config.DetectionParams``."""
+    from scipy.spatial import cKDTree
+
     pts, src = [], []  # src: 0 = T1 surface in mask, 1 = T2 added, 2 = T2 removed (uncovered ground)
+    flat = []  # T1 ground in masks
     for rec in views:
         if rec.mask.any():
             m = np.zeros_like(rec.mask)
             m[::stride, ::stride] = rec.mask[::stride, ::stride]
             m &= np.isfinite(rec.depth)
+            if rec.label is not None and not params.vegetation_evidence:
+                m &= rec.label != VEGETATION
             if m.any():
                 X = backproject(np.where(m, rec.depth, np.inf), rec.K, rec.pose)[m].astype(np.float64)
                 # only raised T1 structure is evidence of its own (a removed volume); T1
                 # ground in a mask is either under or behind an added structure, whose
-                # extent the T2 points and the fill-down give without it
-                X = X[X[:, 2] - ground.height(X) > params.range_threshold_m]
-                pts.append(X)
-                src.append(np.zeros(len(X), np.int8))
+                # extent the T2 points and the fill-down give without it, or the top of an
+                # excavation (kept below where dug T2 points lie under it)
+                raised = X[:, 2] - ground.height(X) > params.range_threshold_m
+                pts.append(X[raised])
+                src.append(np.zeros(int(raised.sum()), np.int8))
+                flat.append(X[~raised])
         if len(rec.t2_changed):
             pts.append(rec.t2_changed)
             src.append(np.where(rec.t2_sign > 0, 1, 2).astype(np.int8))
@@ -267,6 +350,22 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         return []
     P = np.concatenate(pts)
     S = np.concatenate(src)
+    # T2 refutes T1: a T1 surface point in a mask with a triangulated T2 point that agrees
+    # with T1 next to it is still there (a view's occlusion artefact, not a removal)
+    same = [rec.t2_same for rec in views if len(rec.t2_same)]
+    if same and (S == 0).any():
+        d, _ = cKDTree(np.concatenate(same)).query(P, k=1, distance_upper_bound=params.refute_m)
+        keep = ~((S == 0) & np.isfinite(d))
+        P, S = P[keep], S[keep]
+    # the top surface of an excavation: T1 ground in masks over dug T2 points
+    dug = P[(S == 2)]
+    if len(dug) and flat:
+        dug = dug[dug[:, 2] - ground.height(dug) < -params.range_threshold_m]
+        F = np.concatenate(flat)
+        if len(dug) and len(F):
+            d, _ = cKDTree(dug[:, :2]).query(F[:, :2], k=1, distance_upper_bound=params.cluster_eps_m)
+            F = F[np.isfinite(d)]
+            P, S = np.concatenate([P, F]), np.concatenate([S, np.zeros(len(F), np.int8)])
     keep = _voxel_unique(P, S, params.voxel_m)
     P, S = P[keep], S[keep]
     votes, hits = view_consistency(P, S == 0, views, behind=S == 2)
@@ -288,8 +387,26 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         Qs = np.concatenate([gsrc[i] for i in members])
         if len(Q) < params.min_cluster_points:
             continue
+        new = Q[Qs == 1]  # triangulated new structure
+        if params.roof_extent and len(new) >= 10:
+            # the extent of a new roof from the masks, at its height (robust top)
+            top = new[new[:, 2] >= np.percentile(new[:, 2], 75)]
+            R = roof_plane_points(views, float(np.median(top[:, 2])), top[:, :2], params.roof_reach_m, stride,
+                                  params.range_threshold_m)
+            if len(R):
+                R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
+                v, h = view_consistency(R, np.zeros(len(R), bool), views)
+                R = R[(v >= min(params.min_view_support, len(views))) & (h >= 0.6 * v) & (h >= 1)]
+                if len(R):
+                    Q = np.concatenate([Q, R])
+                    Qs = np.concatenate([Qs, np.ones(len(R), np.int8)])
         gz = ground.height(Q)
         above = Q[:, 2] - gz
+        # uncovered ground at ground level carries no volume; outside the old structure
+        # (mask and triangulation noise) it only widens the hull
+        flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
+        if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
+            Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
         t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
         t2_added = int((Qs == 1).sum())
@@ -299,10 +416,11 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         down = Q[off].copy()
         down[:, 2] = gz[off]
         full = np.concatenate([Q, down]) if len(down) else Q
+        completed: list[int] = []
         if buildings is not None and params.complete_buildings:
-            extra = [buildings.points_of(g) for g in buildings.touching(full)]
-            if extra:
-                full = np.concatenate([full] + extra)
+            completed = buildings.touching(full, new_structure=new)
+            if completed:
+                full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
         vol = hull_volume(full)
         if vol < params.min_change_volume_m3:
             continue
@@ -312,7 +430,9 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             kind = "removed"
         else:
             kind = "mixed"
-        clusters.append(ChangeCluster(full, kind, vol))
+        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
+                    "points": int(len(Q)), "completed": completed}
+        clusters.append(ChangeCluster(full, kind, vol, evidence))
     return clusters
 
 

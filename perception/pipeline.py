@@ -230,7 +230,7 @@ class ChangePerception:
         shape = gray.shape
         # geometric cue: sparse ray-range points + dense photo-consistency
         t0 = time.perf_counter()
-        changed_pts, changed_sign, changed_uv = [], [], []
+        changed_pts, changed_sign, changed_uv, same_pts = [], [], [], []
         votes = []
         for fr, tv in pairs:
             if not tv.aligned:
@@ -241,6 +241,7 @@ class ChangePerception:
             add = (diff > thr) & (diff1 > thr) & ~dc & ~dc1
             rem = (diff < -thr) & (diff1 < -thr) & ~dc & ~dc1
             sel = add | rem
+            same_pts.append(tv.points[(np.abs(diff) < thr) & (np.abs(diff1) < thr) & ~dc & ~dc1])
             changed_pts.append(tv.points[sel])
             changed_sign.append(np.where(add[sel], 1, -1))
             changed_uv.append((tv.uv2[sel] + 0.5) * self.scale - 0.5)
@@ -293,7 +294,8 @@ class ChangePerception:
             best = np.max(np.where(np.isfinite(np.stack(votes)), np.stack(votes), -np.inf), axis=0)
             consistent = best >= p.ncc_threshold
         fused = fuse(gmask, amask, dont, consistent=consistent)
-        record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign)
+        record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign,
+                            np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label)
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]

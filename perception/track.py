@@ -17,8 +17,10 @@ Revisit therefore first *associates*, then applies the paper's rule:
   Associated and IoU >= phi: P^t = P^t_j (a fresh reconstruction of the same area from
   the latest, refined views replaces the older one: the paper's text).
 - Not associated: the cluster is a different change area and goes to the queue (merged
-  by the same rule into a queued area it is associated with). Clusters associated with
-  an area already explored (``done``) are ignored so the drone does not return to it.
+  by the same rule into a queued area it is associated with). A cluster associated with
+  an area already explored (``done``) may refine that area's hull (the replace branch,
+  by a hull no smaller: later, better placed views see more of it) but does not re-open
+  it, so the drone does not return to it.
 - Confirmation (not in the paper): a new area enters the queue as *tentative* and is
   confirmed once ``min_updates`` frames have seen it (the extraction over the latest 8
   views drops a one-frame artefact on the next frame); a tentative area not seen again
@@ -201,7 +203,7 @@ class TargetTracker:
             c = clusters[i]
             if len(c.points) < 4:
                 continue
-            if any(self._associated(d, c.points)[0] for d in self._done):
+            if self._refine_done(c, touched):
                 continue
             if self._current is not None:
                 assoc, iou = self._associated(self._current, c.points)
@@ -229,6 +231,22 @@ class TargetTracker:
         if self._current is None:
             self._pop_nearest()
         return self._current
+
+    def _refine_done(self, c: ChangeCluster, touched: set[int]) -> bool:
+        """A cluster associated with an explored area refines that area's hull by the
+        paper's replace branch (IoU >= phi; later, better placed views see more of it) when
+        the new hull is no smaller, and never re-opens it for exploration. True when the cluster belonged to an explored area."""
+        for k, d in enumerate(self._done):
+            assoc, iou = self._associated(d, c.points)
+            if assoc:
+                # only the replace branch, and only by a hull no smaller: a cluster from
+                # views passing by covers less of the area than its exploration did, and a
+                # union with whatever lies next to it would grow it with its neighbours
+                if d.id not in touched and iou >= self.phi and c.volume >= d.volume:
+                    self._done[k] = self._apply_rule(d, c, iou)
+                    touched.add(d.id)
+                return True
+        return False
 
     def _pop_nearest(self) -> None:
         ready = [k for k, q in enumerate(self._queue) if q.updates >= self.min_updates]

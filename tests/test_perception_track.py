@@ -84,3 +84,25 @@ def test_new_area_is_confirmed_by_a_second_frame_and_one_offs_are_forgotten():
 def test_bad_phi_is_rejected():
     with pytest.raises(ValueError, match="phi"):
         TargetTracker(phi=1.5)
+
+
+def test_an_explored_area_is_refined_by_a_larger_view_but_never_reopened_or_grown_by_neighbours():
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    part = ChangeCluster(box_points([0, 0, 0], [12, 20, 15]), "added")
+    part.volume = 12 * 20 * 15
+    tr.update([part], np.zeros(3))
+    tr.finish_current()
+    assert tr.current is None and len(tr.done) == 1
+    # later views see the whole building (IoU 0.6 >= phi, larger): the explored hull grows
+    whole = ChangeCluster(box_points([0, 0, 0], [20, 20, 15], seed=4), "added")
+    whole.volume = 20 * 20 * 15
+    assert tr.update([whole], np.zeros(3)) is None and not tr.queue
+    assert tr.done[0].points[:, 0].max() > 19 and "replace" in tr.done[0].history[-1]
+    # a smaller partial view does not shrink it
+    tr.update([part], np.zeros(3))
+    assert tr.done[0].points[:, 0].max() > 19
+    # a neighbour touching it (IoU 0) is neither merged into it nor queued
+    beside = ChangeCluster(box_points([21, 0, 0], [40, 20, 10], seed=6), "removed")
+    beside.volume = 19 * 20 * 10
+    tr.update([beside], np.zeros(3))
+    assert tr.done[0].points[:, 0].max() < 21 and tr.current is None and not tr.queue

@@ -1,0 +1,126 @@
+"""3D change extraction (perception.extract) on rendered T1 geometry with exact masks:
+the roof extent of a new structure from the masks, T2 evidence refuting a T1 'removal',
+completion with a building only when the change involves it, trees are not evidence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.config import DetectionParams
+from perception.detect import hull_silhouettes
+from perception.extract import BuildingObjects, GroundModel, ViewRecord, extract_changes, roof_plane_points
+from perception.geometry import Pose
+from perception.render import Renderer
+from perception_scenes import box_corners, box_mesh
+from planning.config import LABEL_ID, CameraConfig
+from planning.view import intrinsics_matrix, rotation_from_heading_tilt
+
+CAM = CameraConfig(width=240, height=180, hfov_deg=70.0)
+K = intrinsics_matrix(CAM)
+# a station over the origin and two beside it, each with a nadir and a tilted view
+POSES = [(x, y, heading, tilt) for (x, y) in [(0.0, 0.0), (-35.0, 10.0), (35.0, -10.0)]
+         for heading, tilt in [(0.0, 0.0), (90.0 if x <= 0 else 270.0, 30.0)]]
+
+
+def _views(t1, masks_of, t2_changed=None, t2_same=None):
+    r = Renderer(t1, lighting="none")
+    out = []
+    for i, (x, y, heading, tilt) in enumerate(POSES):
+        pos = np.array([x, y, 120.0])
+        rot = rotation_from_heading_tilt(heading, tilt)[0]
+        res = r.render(CAM, pos, rot, with_rgb=False)
+        pose = Pose(pos, rot)
+        mask = masks_of(pose) & np.isfinite(res.depth)
+        changed = np.zeros((0, 3)) if t2_changed is None else t2_changed
+        out.append(ViewRecord(i, pose, K, mask, res.depth, changed, np.ones(len(changed), int),
+                              np.zeros((0, 3)) if t2_same is None else t2_same, res.label))
+    return out
+
+
+def _silhouette(*corner_sets):
+    return lambda pose: hull_silhouettes(list(corner_sets), K, pose.position, pose.rotation, (CAM.height, CAM.width))
+
+
+def _roof_grid(x0, x1, y0, y1, z, step=2.0):
+    xs, ys = np.meshgrid(np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step))
+    return np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, z)], 1)
+
+
+def test_new_roof_takes_its_extent_from_the_masks():
+    t1 = box_mesh([])  # open ground; T2 adds a 20 x 20 x 15 m building at the origin
+    new = box_corners(0, 0, 20, 20, 15)
+    partial = _roof_grid(-9, -3, -9, 9, 15.0)  # triangulated on the west third of the roof only
+    views = _views(t1, _silhouette(new), t2_changed=partial)
+    ground = GroundModel(t1)
+    with_extent = extract_changes(views, ground, DetectionParams(min_cluster_points=10))
+    without = extract_changes(views, ground, DetectionParams(min_cluster_points=10, roof_extent=False))
+    assert len(with_extent) == 1 and len(without) == 1
+    assert with_extent[0].kind == "added"
+    assert without[0].points[:, 0].max() < 0  # the sparse points alone: a third of the roof
+    lo, hi = with_extent[0].points.min(0), with_extent[0].points.max(0)
+    assert lo[0] < -8 and hi[0] > 8 and lo[1] < -8 and hi[1] > 8  # the whole roof
+    assert hi[0] < 12 and hi[1] < 12 and lo[0] > -12  # not beyond it (2 m of mask tolerance)
+    assert 0.8 * 6000 < with_extent[0].volume < 1.3 * 6000
+
+
+def test_roof_plane_skips_pixels_where_t1_is_at_that_height():
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0)])  # an existing roof at 15 m
+    views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15)))
+    pts = roof_plane_points(views, 15.0, np.zeros((1, 2)), 30.0)
+    # the mask is the existing building: no plane point on its roof (the plane is on T1
+    # there); wall pixels give points in the air beside it (the consistency check's job)
+    assert len(pts) > 0
+    over_roof = (np.abs(pts[:, 0]) < 9.5) & (np.abs(pts[:, 1]) < 9.5)
+    assert not over_roof.any()
+    assert np.all(np.abs(pts[:, 2] - 15.0) < 1e-6)
+
+
+def test_t2_points_on_the_t1_surface_refute_a_removal():
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0)])
+    mask = _silhouette(box_corners(0, 0, 20, 20, 15))
+    ground = GroundModel(t1)
+    params = DetectionParams(min_cluster_points=10)
+    removed = extract_changes(_views(t1, mask), ground, params)
+    assert len(removed) == 1 and removed[0].kind == "removed"
+    # T2 triangulated points lie on the building: it is still there
+    still_there = np.concatenate([_roof_grid(-9, 9, -9, 9, 15.0, 3.0)] +
+                                 [_roof_grid(x, x, -9, 9, z, 3.0) for x in (-10.0, 10.0) for z in (4.0, 8.0, 12.0)])
+    assert extract_changes(_views(t1, mask, t2_same=still_there), ground, params) == []
+
+
+def test_completion_needs_the_roof_not_a_facade():
+    # A is removed; the masks spill onto the facade of B, 6 m east of it, up to 8 m of its 18 m
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (22.0, 0.0, 10.0, 24.0, 18.0), (-60.0, 60.0, 10.0, 10.0, 9.0)])
+    spill = box_corners(16.6, 0.0, 0.8, 20.0, 8.0)
+    views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15), spill))
+    buildings = BuildingObjects(t1)
+    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10), buildings=buildings)
+    assert clusters
+    roof_b = np.array([24.0, 0.0])
+    for c in clusters:
+        lo, hi = c.points.min(0), c.points.max(0)
+        assert not (lo[0] < roof_b[0] < hi[0] and lo[1] < roof_b[1] < hi[1] and hi[2] > 16), \
+            "building B was taken into a change it only touches with a facade"
+    a = [c for c in clusters if c.points[:, 0].min() < -8]
+    assert a and a[0].evidence["completed"]  # A itself is completed with its T1 object
+
+
+def test_trees_in_a_mask_are_not_removal_evidence():
+    t1 = box_mesh([(0.0, 0.0, 12.0, 12.0, 10.0)])
+    t1.face_labels[t1.face_object == 1] = LABEL_ID["vegetation"]
+    views = _views(t1, _silhouette(box_corners(0, 0, 12, 12, 10)))
+    ground = GroundModel(t1)
+    assert extract_changes(views, ground, DetectionParams(min_cluster_points=10)) == []
+    kept = extract_changes(views, ground, DetectionParams(min_cluster_points=10, vegetation_evidence=True))
+    assert len(kept) == 1 and kept[0].kind == "removed"
+
+
+@pytest.mark.parametrize("n", [0, 5])
+def test_roof_plane_needs_enough_new_points(n):
+    t1 = box_mesh([])
+    pts = _roof_grid(-9, -9 + 2 * max(n - 1, 0), 0, 0, 15.0)[:n]
+    views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15)), t2_changed=pts)
+    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=3))
+    # too few triangulated points: no roof extent is inferred from the masks alone
+    assert all(c.points[:, 0].max() < 0 for c in clusters)
