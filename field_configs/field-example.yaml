@@ -38,3 +38,8 @@ bus:
 console:
   host: 127.0.0.1
   port: 8765
+camera_node:              # revisit camera on the companion computer
+  # the flight controller's MAVLink as mavlink-router hands it to local clients: the
+  # node reads the pose at exposure itself (FrameMeta.pose_source = mavlink)
+  mavlink: udpin://127.0.0.1:14601
+  pose_max_age_s: 0.5

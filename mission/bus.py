@@ -230,6 +230,9 @@ class FrameMeta(Msg):
     intrinsics: Intrinsics
     camera: str | int | None = None
     source: str = Field("camera", description="sim | opencv | replay | ...")
+    pose_source: str = Field("hint", description="where the pose at exposure came from: mavlink (the vehicle's "
+                                                 "telemetry), mavlink+hint_rotation, hint (the request's pose hint)")
+    pose_age_s: float | None = Field(None, description="age of the MAVLink pose sample at exposure (wall seconds)")
 
 
 @dataclass

@@ -127,11 +127,14 @@ def camera(
     backend: str = typer.Option("sim", "--backend", help="sim | opencv | replay"),
     scene: Optional[Path] = typer.Option(None, "--scene", help="scene bundle with t2 (sim back end)"),
     source: Optional[str] = typer.Option(None, "--source", help="device / stream URL (opencv) or folder (replay)"),
+    mavlink: Optional[str] = typer.Option(None, "--mavlink", help="read the vehicle's pose from this MAVLink stream, "
+                                          "e.g. udpin://127.0.0.1:14601 (sitl-lite --extra-port 14601); default: "
+                                          "camera_node.mavlink of the config, else the pose in each request"),
 ) -> None:
     """The drone-side camera node: answers capture requests over Zenoh."""
     from mission.camera_node import run_camera
 
-    _run(run_camera, config, backend=backend, scene=scene, source=source)
+    _run(run_camera, config, backend=backend, scene=scene, source=source, mavlink=mavlink)
 
 
 @app.command("sitl-lite")

@@ -63,6 +63,11 @@ class SimulationConfig(StrictModel):
     attitude_sigma_deg: float = Field(0.5, ge=0, description="reported attitude error (1 sigma)")
     speedup: float = Field(1.0, gt=0, description="simulated-time speed-up of sitl-lite")
     seed: int = Field(0, description="seed of the simulated camera and vehicle")
+    vehicle_pose: Literal["planned", "mavlink"] = Field(
+        "planned", description="where the rehearsal's vehicle holds at a stop: exactly there (planned), or where a "
+                               "MAVLink vehicle holding at the stop's mission item reports itself (mavlink: 1e-7 deg, "
+                               "float32 altitude, mm; mission.sitl.emulator.reported_hold_enu), so a rehearsal sees "
+                               "the frames of a sitl-lite flight bit for bit")
 
 
 class PerceptionConfig(StrictModel):
@@ -77,7 +82,20 @@ class PerceptionConfig(StrictModel):
     min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
     cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")
+    refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "
+                                                   "is not a change (0: off)")
+    roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
+    vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     jpeg_quality: int = Field(90, ge=10, le=100, description="JPEG quality of frames on the bus and on disk")
+
+
+class CameraNodeConfig(StrictModel):
+    """The drone-side camera node (``revisit camera``): where it reads the vehicle's pose."""
+
+    mavlink: str | None = Field(None, description="the vehicle's MAVLink telemetry for the pose at exposure, e.g. "
+                                                  "udpin://127.0.0.1:14601 (sitl-lite --extra-port, PX4 mavlink -o); "
+                                                  "none: the pose the controller puts in the request")
+    pose_max_age_s: float = Field(1.0, gt=0, description="a MAVLink pose older than this is stale (the hint is used)")
 
 
 class ConsoleConfig(StrictModel):
@@ -100,6 +118,7 @@ class RevisitConfig(StrictModel):
     bus: BusConfig = Field(default_factory=BusConfig)
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     console: ConsoleConfig = Field(default_factory=ConsoleConfig)
+    camera_node: CameraNodeConfig = Field(default_factory=CameraNodeConfig)
 
     @property
     def view_pad_limit(self) -> float:

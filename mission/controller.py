@@ -69,6 +69,10 @@ class FlyOptions:
     #: stop the planner may not pick)
     arrival_tolerance_m: float = 1.0      #: capture when this close to the stop
     yaw_tolerance_deg: float = 3.0
+    settle_s: float = 0.2                 #: hold still this long (wall) before the capture ...
+    settle_m: float = 0.1                 #: ... moving at most this much,
+    settle_yaw_deg: float = 0.5           #: ... turning at most this much,
+    level_tolerance_deg: float = 3.0      #: ... with roll and pitch within this
     connect_timeout_s: float = 20.0
     call_timeout_s: float = 5.0
     link_loss_timeout_s: float = 30.0     #: wait this long for a lost link before giving up
@@ -394,18 +398,22 @@ class MissionController:
             pass
 
     def _on_sigint(self) -> None:
+        """Ctrl-C: pause and ask continue / abort (a terminal); abort at once without a
+        terminal, or on a second Ctrl-C while the question is open."""
         self._sigint += 1
-        if self._sigint > 1 or not sys.stdin.isatty():
+        self.record("ctrl_c", count=self._sigint, status=self.status, interactive=_interactive())
+        if self._sigint > 1 or not _interactive():
             self.abort_reason = "Ctrl-C"
             self.paused.clear()
             return
-        asyncio.ensure_future(self._sigint_prompt())
+        self._tasks.append(asyncio.ensure_future(self._sigint_prompt()))
 
     async def _sigint_prompt(self) -> None:
+        paused = False
         if self.status == "flying":
-            await self.operator("pause", source="ctrl-c")
-        loop = asyncio.get_running_loop()
-        answer = await loop.run_in_executor(None, lambda: input("paused: [c]ontinue or [a]bort (return and land)? "))
+            paused, _ = await self.operator("pause", source="ctrl-c")
+        what = "paused" if paused else self.status
+        answer = await _ask(f"{what}: [c]ontinue or [a]bort (return and land)? ")
         self._sigint = 0
         if answer.strip().lower().startswith("a"):
             await self.operator("abort", source="ctrl-c")
@@ -434,6 +442,19 @@ class MissionController:
         atomic_write_bytes(pkl, pickle.dumps(path))
         return path, dt
 
+    def _planner_options(self):
+        """``planning.online.OnlineOptions`` as ``revisit rehearse`` builds them: the real-time
+        views' padding is limited to the geofence margin (``RevisitConfig.view_pad_limit``),
+        so the flight plans the views the rehearsal plans, all inside the fence."""
+        import dataclasses
+
+        from planning.online import OnlineOptions
+
+        opts = self.opt.planner_options or OnlineOptions()
+        if opts.pad_limit_m is None:
+            opts = dataclasses.replace(opts, pad_limit_m=self.cfg.view_pad_limit)
+        return opts
+
     def _restore(self) -> dict | None:
         """Planner, tracker and counters from the last ``planner_state`` record of the log."""
         from mission.journal import replay
@@ -451,7 +472,7 @@ class MissionController:
             raise RevisitError(f"{self.out}: the journalled flight has flown its whole plan; nothing to resume")
         P, cam, rig = self.cfg.planning, self.cfg.camera, self.cfg.rig
         self.planner = OnlinePlanner.from_dict(st["planner"], self.prior, self.bundle.t1.raycasting_scene(), P, cam, rig,
-                                               self.opt.planner_options)
+                                               self._planner_options())
         self.planner.step_times = list(st.get("step_times", []))
         self.tracker = tracker_from_dict(st["tracker"])
         c = st["counters"]
@@ -582,7 +603,7 @@ class MissionController:
             nxt = self._planned_from_decision(decision)
         else:
             self.planner = OnlinePlanner(self.prior, self.bundle.t1.raycasting_scene(), cfg.planning, cfg.camera, cfg.rig,
-                                         self.opt.planner_options, start=self.home)
+                                         self._planner_options(), start=self.home)
             self.tracker = TargetTracker(phi=cfg.planning.phi)
             self.record("plan", prior_views=int(len(self.prior.views)), stops=int(self.prior.stop_positions.shape[0]),
                         seconds=round(prior_time, 3), length_m=round(float(self.prior.length), 2))
@@ -638,6 +659,9 @@ class MissionController:
                                + "\n".join(f"  {c.name}: {c.detail}" for c in rep.failures()))
         if not self.yes:
             await self._confirm()
+        if self.abort_reason and not s.in_air:  # Ctrl-C or an abort before take-off: nothing is flown
+            self.record("flight_aborted", reason=self.abort_reason, before="take-off")
+            return await self._finish(landed_already=True)
         # ---------------------------------------------------------- fence, first segment, take-off
         fence_lla = self.bundle.geo.enu2geodetic(np.column_stack([self.env.fence_xy, np.zeros(len(self.env.fence_xy))]))
         await self._vcall("upload_geofence", self.vehicle.upload_geofence, [(float(a), float(b)) for a, b, _ in fence_lla],
@@ -676,10 +700,9 @@ class MissionController:
         return await self._finish()
 
     async def _confirm(self) -> None:
-        if not sys.stdin.isatty():
+        if not _interactive():
             raise RevisitError("take-off needs the operator's confirmation: run in a terminal, or pass --yes")
-        loop = asyncio.get_running_loop()
-        answer = await loop.run_in_executor(None, lambda: input("Take off and fly this mission? [y/N] "))
+        answer = await _ask("Take off and fly this mission? [y/N] ")
         if answer.strip().lower() not in ("y", "yes"):
             self.record("end", reason="operator declined take-off")
             raise RevisitError("take-off declined by the operator")
@@ -788,6 +811,8 @@ class MissionController:
         target = cur.seg.position
         tol = self.opt.arrival_tolerance_m
         end = time.monotonic() + self.opt.leg_timeout_s
+        since = time.monotonic()
+        recent: list[tuple] = []   # (wall, ENU, yaw, telemetry time) over the last settle_s
         while True:
             if self.abort_reason:
                 raise FlightAborted(self.abort_reason)
@@ -798,17 +823,47 @@ class MissionController:
                 await self._link_watch()
                 end = time.monotonic() + self.opt.leg_timeout_s
                 continue
+            if self.paused.is_set():  # the operator holds the vehicle: the leg's clock waits too
+                end = time.monotonic() + self.opt.leg_timeout_s
+                await asyncio.sleep(0.05)
+                continue
             seg = self.uploader.active
             k = seg.position_of(cur.seg.stop) if seg is not None else None
             if s.has_position and k is not None and s.mission_current == seg.wp_index[k]:
                 p = self.enu_of_state(s)
-                if np.linalg.norm(p - target) <= tol and yaw_error(s.yaw_deg, cur.seg.yaw_deg) <= self.opt.yaw_tolerance_deg:
-                    await asyncio.sleep(0.05)  # settle one telemetry period
+                now = time.monotonic()
+                recent.append((now, p, float(s.yaw_deg), s.time_s))
+                while recent and recent[0][0] < now - self.opt.settle_s:
+                    recent.pop(0)
+                if np.linalg.norm(p - target) <= tol and yaw_error(s.yaw_deg, cur.seg.yaw_deg) <= self.opt.yaw_tolerance_deg \
+                        and self._still(s, recent, since):
                     return True
+            else:
+                recent.clear()
             if time.monotonic() > end:
                 self.record("arrival_timeout", stop=int(cur.planned.stop), mission_current=s.mission_current)
                 return False
             await asyncio.sleep(0.05)
+
+    def _still(self, s, recent: list, since: float) -> bool:
+        """The vehicle holds still: level (roll and pitch within ``level_tolerance_deg``; a
+        multicopter tilts to move) and, over the last ``settle_s`` of telemetry, its position
+        moved at most ``settle_m`` and its yaw at most ``settle_yaw_deg`` across at least two
+        telemetry updates. A capture then sees the hold's pose, whoever reads it (this
+        controller for the request's hint, the camera node from MAVLink): with sitl-lite the
+        exact point of the mission item (``mission.sitl.emulator.reported_hold_enu``), not
+        the last sample of the approach."""
+        o = self.opt
+        if time.monotonic() - since < o.settle_s or not recent or recent[0][0] > time.monotonic() - o.settle_s + 0.06:
+            return False                                # not yet a whole window at the stop
+        if len({r[3] for r in recent}) < 2:
+            return False                                # no fresh telemetry in the window
+        for a in (s.roll_deg, s.pitch_deg):
+            if math.isfinite(a) and abs(a) > o.level_tolerance_deg:
+                return False
+        p, yaw = recent[-1][1], recent[-1][2]
+        return all(np.linalg.norm(q - p) <= o.settle_m and (not math.isfinite(y) or yaw_error(y, yaw) <= o.settle_yaw_deg)
+                   for _, q, y, _ in recent)
 
     async def _release(self, cur: _Stop) -> None:
         seg = self.uploader.active
@@ -905,7 +960,8 @@ class MissionController:
             self.fs.frame_times.append(time.perf_counter() - tf)
             side = {"stop": int(pv.stop), "mode": pv.mode, "pose_at_exposure": meta.pose.model_dump(mode="json"),
                     "intrinsics": meta.intrinsics.model_dump(mode="json"), "timestamp": meta.timestamp,
-                    "camera": meta.camera, "source": meta.source, "planned_position": pv.position,
+                    "camera": meta.camera, "source": meta.source, "pose_source": getattr(meta, "pose_source", "hint"),
+                    "planned_position": pv.position,
                     "flight_time_s": round(self._flight_s(), 2)}
             if res is not None:
                 try:
@@ -1074,6 +1130,35 @@ class MissionController:
 
 _WARN_KINDS = {"link_lost", "upload_failed", "upload_abandoned", "view_skipped", "battery_return", "autopilot_failsafe",
                "flight_aborted", "segment_refused", "arrival_timeout", "capture_error", "vehicle_call_failed"}
+
+
+def _interactive() -> bool:
+    """Is there an operator at a terminal (stdin a TTY)?"""
+    try:
+        return sys.stdin is not None and sys.stdin.isatty()
+    except (ValueError, OSError):  # closed stdin
+        return False
+
+
+async def _ask(prompt: str) -> str:
+    """``input(prompt)`` without blocking the event loop, on a daemon thread: a question
+    left open when the flight ends (the vehicle landed, a second Ctrl-C) must not keep the
+    process alive the way a pending executor job does at ``asyncio.run``'s shutdown."""
+    loop = asyncio.get_running_loop()
+    fut = loop.create_future()
+
+    def read() -> None:
+        try:
+            answer = input(prompt)
+        except (EOFError, OSError, ValueError):
+            answer = ""
+        try:
+            loop.call_soon_threadsafe(lambda: None if fut.done() else fut.set_result(answer))
+        except RuntimeError:  # the loop is gone: the flight ended meanwhile
+            pass
+
+    threading.Thread(target=read, name="revisit-prompt", daemon=True).start()
+    return await fut
 
 
 def _check(name: str, ok: bool, detail: str):

@@ -198,6 +198,14 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     tracker = TargetTracker(phi=P.phi)
     simcam = _camera_for(bundle, cfg)
     vehicle = KinematicVehicle(cfg.vehicle, home)
+    if cfg.simulation.vehicle_pose == "mavlink":  # the hold as a MAVLink vehicle reports it (see SimulationConfig)
+        from mission.sitl.emulator import reported_hold_enu
+
+        def held(p):
+            return reported_hold_enu(bundle.geo, home, p)
+    else:
+        def held(p):
+            return p
     vehicle.take_off(P.safe_height_m)
     frame_times: list[float] = []
     views_flown = 0
@@ -245,7 +253,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
                     vehicle.turn_to(_heading_of(rot))
                 if k == 0 or rig.kind == "gimbal":
                     vehicle.capture()
-                cap = simcam.capture(sp.position, rot, vehicle.time_s)
+                cap = simcam.capture(held(sp.position), rot, vehicle.time_s)
                 rgb = _cap_field(cap, "rgb", "image")
                 jpeg = _cap_field(cap, "jpeg")
                 rpos = np.asarray(_cap_field(cap, "reported_position", "position"), dtype=np.float64)

@@ -3,7 +3,9 @@ node (sim back end, Zenoh) + the controller, on a tiny textured scene with a 320
 and the emulator at x30. Every flight ends landed and disarmed with its result folder
 complete; the faults (lost frame, rejected and partial uploads, a 10 % lossy link, a
 link drop, low battery, an operator abort, a ground-station kill + --resume) each end in
-a safe state with nothing lost and only verified missions flown."""
+a safe state with nothing lost and only verified missions flown. The operator at a
+terminal (a pty): the take-off question, and Ctrl-C (pause, ask, continue or abort).
+The demo scene: tests/test_fly_demo_e2e.py."""
 
 from __future__ import annotations
 
@@ -18,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_fly_e2e_support import (accepted_missions, count_kind, harness, records, summary, tiny_config, tiny_scene,
-                                  when)
+from test_fly_e2e_support import (accepted_missions, check_result_folder, count_kind, harness, records, summary, tiny_config,
+                                  tiny_scene, when)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -34,37 +36,6 @@ def _opts(**kw):
     from mission.controller import FlyOptions
 
     return FlyOptions(**kw)
-
-
-def check_result_folder(out: Path, sim) -> dict:
-    """Contract files, a frame set per view, the log's uploads all verified and flown."""
-    from mission.journal import validate_summary
-
-    s = summary(out)
-    validate_summary(s)
-    for name in ("log.jsonl", "path.geojson", "changes.geojson", "feasibility.txt", "feasibility.png",
-                 "config.resolved.yaml", "planner_state.json"):
-        assert (out / name).is_file(), name
-    frames = records(out, "frame")
-    assert len({r["view_id"] for r in frames}) == s["views_flown"] == len(frames)
-    for r in frames:
-        meta = json.loads((out / r["meta"]).read_text())
-        assert (out / r["image"]).is_file() and (out / r["mask"]).is_file() and (out / r["t1_render"]).is_file()
-        pose = meta["pose_at_exposure"]
-        assert len(pose["position_enu"]) == 3 and np.asarray(pose["rotation_cam2world"]).shape == (3, 3)
-        assert "stats" in meta and meta["seq"] == r["seq"] and meta["view_id"] == r["view_id"]
-        assert np.linalg.norm(np.asarray(meta["planned_position"]) - np.asarray(pose["position_enu"])) < 6.0
-    ups = records(out, "upload")
-    # the vehicle only ever held missions the controller sent whole: each verified upload, plus
-    # at most one per attempt that reached the vehicle but whose confirmation was lost (it is
-    # then re-sent and verified; never a partial mission)
-    unconfirmed = [r for r in records(out, "upload_failed") if r.get("reason") == "unconfirmed"]
-    assert len(ups) <= accepted_missions(sim) <= len(ups) + len(unconfirmed)
-    st = sim.state()
-    assert st.landed and not st.armed and np.hypot(st.north_m, st.east_m) < 1.5
-    path = json.loads((out / "path.geojson").read_text())
-    assert sum(f["properties"]["n_points"] for f in path["features"]) > 10
-    return s
 
 
 async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
@@ -325,3 +296,139 @@ async def test_gimbal_rig_flies_gimbal_items_and_headings(tiny, tmp_path):
         meta = json.loads((out / fr["meta"]).read_text())
         if v["planned"]["orientations"][0] != "nadir":               # the camera looks where the view looks
             assert abs(((meta["pose_at_exposure"]["heading_deg"] - cap["yaw_deg"]) + 180) % 360 - 180) < 5.0
+
+
+def _spawn_fly(scene: Path, cfg_file: Path, out: Path, stdin, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+               yes: bool = True):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.Popen([sys.executable, "-m", "mission.cli", "fly", str(scene), "--config", str(cfg_file),
+                             "--out", str(out)] + (["--yes"] if yes else []), cwd=str(ROOT), env=env, stdin=stdin,
+                            stdout=stdout, stderr=stderr)
+
+
+class _Terminal:
+    """A pty as the process's terminal; ``text`` is everything it wrote there."""
+
+    def __init__(self) -> None:
+        import pty
+
+        self.master, self.slave = pty.openpty()
+        self.buf = bytearray()
+        self.loop = asyncio.get_running_loop()
+        self.loop.add_reader(self.master, self._drain)
+
+    def _drain(self) -> None:
+        try:
+            self.buf.extend(os.read(self.master, 65536))
+        except OSError:                       # the process closed the terminal
+            self.loop.remove_reader(self.master)
+
+    def spawned(self) -> None:
+        os.close(self.slave)
+
+    def type(self, text: str) -> None:
+        os.write(self.master, text.encode())
+
+    def count(self, needle: bytes) -> int:
+        return self.buf.count(needle)
+
+    @property
+    def text(self) -> str:
+        return self.buf.decode(errors="replace")
+
+    def close(self) -> None:
+        self.loop.remove_reader(self.master)
+        os.close(self.master)
+
+
+async def _wait_exit(proc, timeout: float = 120.0) -> int:
+    await when(lambda: proc.poll() is not None, timeout)
+    return proc.returncode
+
+
+async def test_take_off_is_confirmed_at_the_terminal_and_a_no_flies_nothing(tiny, tmp_path):
+    """Without ``--yes`` the operator reads the feasibility report and answers at the
+    terminal; 'n' ends the run before anything is uploaded or armed."""
+    scene, cfg_path = tiny
+    out = tmp_path / "declined"
+    async with harness(scene, cfg_path) as h:
+        term = _Terminal()
+        proc = _spawn_fly(scene, h.write_config(tmp_path / "flight.yaml"), out, stdin=term.slave, stdout=term.slave,
+                          stderr=term.slave, yes=False)
+        term.spawned()
+        try:
+            await when(lambda: term.count(b"Take off and fly this mission? [y/N]") == 1 or proc.poll() is not None, 120)
+            assert proc.poll() is None, term.text[-2000:]
+            assert "feasibility" in term.text.lower() or (out / "feasibility.txt").is_file()
+            term.type("n\n")
+            assert await _wait_exit(proc) == 2, term.text[-2000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            term.close()
+        assert "take-off declined" in term.text
+        st = h.sim.state()
+        assert not st.armed and st.landed and st.mission_count == 0 and accepted_missions(h.sim) == 0
+    assert records(out, "end")[-1]["reason"] == "operator declined take-off"
+    assert (out / "feasibility.txt").is_file() and (out / "feasibility.png").is_file()
+
+
+async def test_ctrl_c_at_a_terminal_pauses_asks_then_continues_or_aborts(tiny, tmp_path):
+    """``revisit fly`` at a terminal (a pty): Ctrl-C holds the vehicle and asks; 'c' flies
+    on, a second Ctrl-C and 'a' return and land with the results written."""
+    scene, cfg_path = tiny
+    out = tmp_path / "ctrl_c"
+    async with harness(scene, cfg_path) as h:
+        term = _Terminal()
+        proc = _spawn_fly(scene, h.write_config(tmp_path / "flight.yaml"), out, stdin=term.slave, stdout=term.slave,
+                          stderr=term.slave)
+        term.spawned()
+        asked = lambda: term.count(b"[c]ontinue or [a]bort")   # noqa: E731
+        try:
+            await when(lambda: count_kind(out, "view") >= 1 or proc.poll() is not None, 120)
+            assert proc.poll() is None, term.text[-2000:]
+            proc.send_signal(signal.SIGINT)
+            await when(lambda: asked() == 1, 30)
+            assert "paused: [c]ontinue" in term.text
+            await when(lambda: h.sim.state().mode == "HOLD", 10)
+            views = count_kind(out, "view")
+            await asyncio.sleep(1.0)               # held: no stop is flown while the operator thinks
+            assert count_kind(out, "view") <= views + 1
+            term.type("c\n")
+            await when(lambda: h.sim.state().mode == "MISSION", 10)
+            await when(lambda: count_kind(out, "view") >= views + 2, 60)
+            proc.send_signal(signal.SIGINT)
+            await when(lambda: asked() == 2, 30)
+            term.type("a\n")
+            assert await _wait_exit(proc) == 0, term.text[-2000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            term.close()
+        check_result_folder(out, h.sim)
+    cmds = [(r["command"], r["source"]) for r in records(out, "command")]
+    assert cmds == [("pause", "ctrl-c"), ("resume", "ctrl-c"), ("pause", "ctrl-c"), ("abort", "ctrl-c")]
+    assert summary(out)["end_reason"] == "operator abort (ctrl-c)"
+    kinds = [r["kind"] for r in records(out)]
+    assert kinds.index("rtl") < kinds.index("landed") < kinds.index("end")
+
+
+async def test_ctrl_c_without_a_terminal_returns_and_lands_at_once(tiny, tmp_path):
+    scene, cfg_path = tiny
+    out = tmp_path / "ctrl_c_batch"
+    async with harness(scene, cfg_path) as h:
+        proc = _spawn_fly(scene, h.write_config(tmp_path / "flight.yaml"), out, stdin=subprocess.DEVNULL)
+        try:
+            await when(lambda: count_kind(out, "view") >= 1 or proc.poll() is not None, 120)
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            proc.send_signal(signal.SIGINT)
+            assert await _wait_exit(proc) == 0, proc.stderr.read().decode()[-2000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.stderr.close()
+        check_result_folder(out, h.sim)
+    s = summary(out)
+    assert s["end_reason"] == "Ctrl-C" and s["status"] == "complete"
+    assert [r["interactive"] for r in records(out, "ctrl_c")] == [False]
+    assert not records(out, "command")

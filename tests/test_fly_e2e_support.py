@@ -11,6 +11,7 @@ import socket
 from contextlib import asynccontextmanager
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 
@@ -49,11 +50,15 @@ def tiny_config(path: Path, width: int = 320, safe_height: float = 70.0, spacing
 
 
 class Harness:
-    """Emulator + camera node; ``cfg`` is the controller's configuration (URL, bus)."""
+    """Emulator + camera node; ``cfg`` is the controller's configuration (URL, bus).
 
-    def __init__(self, scene: Path, config: Path, speedup: float = 30.0) -> None:
+    ``camera_mavlink``: the camera node reads the vehicle's pose from the emulator's
+    second MAVLink stream (``--extra-port``, ``mission.camera_node.MavlinkPose``) instead
+    of the pose hint in each request."""
+
+    def __init__(self, scene: Path, config: Path, speedup: float = 30.0, camera_mavlink: bool = False) -> None:
         from mission.bus import Bus, free_tcp_port, loopback_config
-        from mission.camera_node import CameraNode, SimBackend
+        from mission.camera_node import CameraNode, MavlinkPose, SimBackend
         from mission.config import load_config
         from mission.sitl.emulator import sitl_from_config
 
@@ -63,9 +68,16 @@ class Harness:
         self.cfg = base.model_copy(update={
             "vehicle": base.vehicle.model_copy(update={"connection_url": f"udpin://127.0.0.1:{self.port}"}),
             "bus": loopback_config(self.bus_port, listen=True, base=base.bus)})
-        self.sim = sitl_from_config(self.cfg, scene=self.scene, port=self.port, speedup=speedup).start()
+        self.camera_port = free_udp_port() if camera_mavlink else None
+        self.sim = sitl_from_config(self.cfg, scene=self.scene, port=self.port, speedup=speedup,
+                                    extra_ports=[self.camera_port] if camera_mavlink else ()).start()
         self.node_bus = Bus(loopback_config(self.bus_port, listen=False, base=base.bus))
-        self.node = CameraNode(self.node_bus, SimBackend(self.scene, self.cfg), self.cfg.camera).start()
+        backend = SimBackend(self.scene, self.cfg)
+        self.poses = None
+        if camera_mavlink:
+            self.poses = MavlinkPose(f"udpin://127.0.0.1:{self.camera_port}", backend.geo,
+                                     system_id=self.cfg.vehicle.system_id).start()
+        self.node = CameraNode(self.node_bus, backend, self.cfg.camera, mavlink=self.poses, rig=self.cfg.rig).start()
 
     def console_bus(self):
         """A console's session: joins the controller's listener."""
@@ -80,12 +92,14 @@ class Harness:
     def close(self) -> None:
         self.node.close()
         self.node_bus.close()
+        if self.poses is not None:
+            self.poses.close()
         self.sim.stop()
 
 
 @asynccontextmanager
-async def harness(scene: Path, config: Path, speedup: float = 30.0):
-    h = Harness(scene, config, speedup)
+async def harness(scene: Path, config: Path, speedup: float = 30.0, camera_mavlink: bool = False):
+    h = Harness(scene, config, speedup, camera_mavlink)
     try:
         yield h
     finally:
@@ -123,3 +137,50 @@ def accepted_missions(sim) -> int:
 
 def summary(out: Path) -> dict:
     return json.loads((Path(out) / "summary.json").read_text())
+
+
+def interrupted_uploads(out: Path) -> list[tuple[int, int]]:
+    """(session, segment) of the uploads a decision started and no record closed: only a
+    controller killed mid-transaction leaves one (segment ids restart per session)."""
+    session, opened, closed = 0, set(), set()
+    for r in records(out):
+        if r["kind"] in ("start", "resume_start"):
+            session += 1
+        elif r["kind"] == "decision" and r.get("upload"):
+            opened.add((session, r["segment"]))
+        elif r["kind"] in ("upload", "upload_failed", "upload_abandoned") and "segment" in r:
+            closed.add((session, r["segment"]))
+    last = session
+    return sorted(k for k in opened - closed if k[0] < last)
+
+
+def check_result_folder(out: Path, sim) -> dict:
+    """Contract files, a frame set per view, the log's uploads all verified and flown."""
+    from mission.journal import validate_summary
+
+    s = summary(out)
+    validate_summary(s)
+    for name in ("log.jsonl", "path.geojson", "changes.geojson", "feasibility.txt", "feasibility.png",
+                 "config.resolved.yaml", "planner_state.json"):
+        assert (out / name).is_file(), name
+    frames = records(out, "frame")
+    assert len({r["view_id"] for r in frames}) == s["views_flown"] == len(frames)
+    for r in frames:
+        meta = json.loads((out / r["meta"]).read_text())
+        assert (out / r["image"]).is_file() and (out / r["mask"]).is_file() and (out / r["t1_render"]).is_file()
+        pose = meta["pose_at_exposure"]
+        assert len(pose["position_enu"]) == 3 and np.asarray(pose["rotation_cam2world"]).shape == (3, 3)
+        assert "stats" in meta and meta["seq"] == r["seq"] and meta["view_id"] == r["view_id"]
+        assert np.linalg.norm(np.asarray(meta["planned_position"]) - np.asarray(pose["position_enu"])) < 6.0
+    ups = records(out, "upload")
+    # the vehicle only ever held missions the controller sent whole: each verified upload, plus
+    # at most one per attempt that reached the vehicle but whose confirmation was lost (it is
+    # then re-sent and verified; never a partial mission), plus at most one per transaction
+    # a killed controller left without an outcome (decided, sent, no record after)
+    unconfirmed = [r for r in records(out, "upload_failed") if r.get("reason") == "unconfirmed"]
+    assert len(ups) <= accepted_missions(sim) <= len(ups) + len(unconfirmed) + len(interrupted_uploads(out))
+    st = sim.state()
+    assert st.landed and not st.armed and np.hypot(st.north_m, st.east_m) < 1.5
+    path = json.loads((out / "path.geojson").read_text())
+    assert sum(f["properties"]["n_points"] for f in path["features"]) > 10
+    return s

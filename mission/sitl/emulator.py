@@ -35,7 +35,8 @@ What it reproduces, and where the behaviour comes from:
 - Parameters (PARAM_REQUEST_READ / _LIST / PARAM_SET, PX4 byte-wise int32 encoding):
   MIS_TAKEOFF_ALT, RTL_RETURN_ALT, MPC_XY_CRUISE, GF_MAX_VER_DIST, GF_ACTION, NAV_DLL_ACT,
   COM_LOW_BAT_ACT ... (see ``DEFAULT_PARAMS``).
-- Telemetry: GLOBAL_POSITION_INT, ATTITUDE, ATTITUDE_QUATERNION (10 Hz), SYS_STATUS,
+- Telemetry: GLOBAL_POSITION_INT, LOCAL_POSITION_NED (origin at home), ATTITUDE,
+  ATTITUDE_QUATERNION (10 Hz), SYS_STATUS,
   BATTERY_STATUS (drains with ``power_w`` over ``battery_capacity_wh`` in sim time),
   GPS_RAW_INT, EXTENDED_SYS_STATE, HOME_POSITION, MISSION_CURRENT, and the camera pose:
   MOUNT_ORIENTATION and GIMBAL_DEVICE_ATTITUDE_STATUS (gimbal pitch / yaw set by the
@@ -255,6 +256,30 @@ def _home_from(config: Any = None, scene: Path | None = None) -> tuple[float, fl
         enu = (float(c[0]), float(c[1]), 0.0)
     lla = bundle.geo.enu2geodetic([enu])[0]
     return float(lla[0]), float(lla[1]), float(lla[2])
+
+
+def reported_hold_enu(geo: Any, home_enu: Sequence[float], position: Sequence[float]):
+    """The scene-ENU position sitl-lite reports (GLOBAL_POSITION_INT) while it holds at the
+    NAV_WAYPOINT that ``mission.upload.build_segment`` makes of the ENU stop ``position``,
+    with home at ``home_enu`` (``geo``: the scene bundle's ``planning.scene.Geo``).
+
+    The chain, each step as the wire carries it: latitude / longitude rounded to the
+    mission item's 1e-7 deg (MISSION_ITEM_INT x, y), the altitude above home to its float32
+    ``z``; the emulator flies there exactly (``_fly_to`` lands on the target once it is
+    within one step) and reports 1e-7 deg and millimetres AMSL. The camera node reading the
+    pose from MAVLink (``mission.camera_node.MavlinkPose``) gets exactly this point, a few
+    millimetres from ``position``; a rehearsal that renders at it sees the flight's frames
+    bit for bit (``tests/test_fly_demo_e2e.py``)."""
+    import numpy as np
+
+    home = np.asarray(home_enu, np.float64).reshape(3)
+    p = np.asarray(position, np.float64).reshape(3)
+    home_alt = float(geo.enu2geodetic(home[None])[0][2])
+    lat, lon, _ = geo.enu2geodetic(p[None])[0]
+    z_rel = float(np.float32(p[2] - home[2]))                  # MISSION_ITEM_INT z (float32)
+    lat_r, lon_r = int(round(lat * 1e7)) * 1e-7, int(round(lon * 1e7)) * 1e-7
+    alt_r = int(round((home_alt + z_rel) * 1000)) * 1e-3          # GLOBAL_POSITION_INT alt (mm)
+    return geo.geodetic2enu(np.array([[lat_r, lon_r, alt_r]]))[0]
 
 
 class SitlLite:
@@ -1288,6 +1313,8 @@ class SitlLite:
             self._send(self._enc.global_position_int_encode(
                 ms, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), int(round(self.u * 1000)),
                 int(self.vn * 100), int(self.ve * 100), int(-self.vu * 100), int((self.yaw % 360.0) * 100)))
+            # the local frame's origin is home (HOME_POSITION x = y = z = 0), as PX4's EKF origin on the ground
+            self._send(self._enc.local_position_ned_encode(ms, self.n, self.e, -self.u, self.vn, self.ve, -self.vu))
             pitch = -math.radians(min(15.0, 1.5 * math.hypot(self.vn, self.ve)))  # nose down when moving
             roll, yaw = 0.0, math.radians(self.yaw)
             self._send(self._enc.attitude_encode(ms, roll, pitch, yaw, 0.0, 0.0, 0.0))
