@@ -3,29 +3,32 @@
 For cities of about 0.1, 0.4, 0.8 and 2 km^2 prints: samples, candidate views, chosen views,
 tour length, planning time per stage, and the ratio of chosen units (stations for the
 five-camera rig, views for the gimbal) to the set-cover LP lower bound on the same
-visibility matrix (min sum x_u s.t. A x >= 1 for every observable sample, 0 <= x <= 1;
-scipy.optimize.linprog, HiGHS).
+visibility matrix (min sum x_u s.t. A x >= 1 for every constrained sample -- the samples the
+removal must cover, seen by at least ``planning.min_observers`` candidate stations --,
+0 <= x <= 1; scipy.optimize.linprog, HiGHS).
 
 Cities come from ``mission.world.synth.synth_bundle`` when it is importable, else from a
 small random box-city generator below (blocks of boxes of varied height on a ground plane,
 built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
-        [--spacing 3.0] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
+        [--spacing 3.0] [--min-observers 1] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
         [--scene 0.8=out/scenes/city-900] [--repeat 3]
 
 Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
 probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
 previous implementation: box footprints, per-view frustum tests); the script prints the time
 ratio and the agreement of the two visibility matrices (identical entries, samples observable
-under one but not the other) and that every sample observable under the method's
-own visibility is covered.
+under one but not the other), the process CPU time of each plan (all threads: on the shared
+machine wall times vary with the load) and that every constrained sample (seen by at least
+``planning.min_observers`` candidate stations) is covered.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import tempfile
 import time
@@ -99,13 +102,16 @@ def city_mesh(area_km2: float, seed: int, scenes: dict[float, str] | None = None
     return load_bundle(tmp / "city", with_t2=False, with_changes=False).t1, "synth_bundle"
 
 
-def lp_bound(a, time_limit: float) -> tuple[float, str]:
-    """Set-cover LP lower bound on the units of ``a (N, U)`` (rows with no unit dropped)."""
+def lp_bound(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[float, str]:
+    """Set-cover LP lower bound on the units of ``a (N, U)`` that cover the samples ``rows``
+    (bool, default all; rows with no unit dropped)."""
     from scipy import sparse
     from scipy.optimize import linprog
 
     a = sparse.csr_matrix(a, dtype=np.float64)
     a.data[:] = 1.0
+    if rows is not None and len(rows) == a.shape[0]:
+        a = a[np.asarray(rows, bool)]
     a = a[np.diff(a.indptr) > 0]
     # identical rows give identical constraints: keep one of each
     key = np.array([hash(a.indices[a.indptr[i]:a.indptr[i + 1]].tobytes()) for i in range(a.shape[0])])
@@ -178,11 +184,15 @@ def report(area, source, mesh, path, wall, label, args) -> float:
           f"tour {path.length:.0f} m, queue pops {st['queue_pops']}")
     print(f"  [{label}] time " + ", ".join(f"{k} {v:.2f}s" for k, v in tm.items() if k != "total") + f" | total {wall:.2f}s")
     if not args.no_lp:
-        t1 = time.perf_counter()
-        bound, status = lp_bound(path.units, args.lp_time)
-        ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
-        print(f"  [{label}] LP lower bound {bound:.1f} units ({status}, {time.perf_counter() - t1:.1f}s): "
-              f"chosen / bound = {ratio:.3f}")
+        # the removal must cover the constrained samples (seen by >= min_observers stations) only;
+        # the bound over every observable sample (the figure before min_observers) is printed too
+        for rows, what in ((path.constrained, f"the {int(path.constrained.sum())} constrained samples"),
+                           (None, "all observable samples")):
+            t1 = time.perf_counter()
+            bound, status = lp_bound(path.units, args.lp_time, rows)
+            ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
+            print(f"  [{label}] LP lower bound {bound:.1f} units on {what} ({status}, "
+                  f"{time.perf_counter() - t1:.1f}s): chosen / bound = {ratio:.3f}")
     return wall
 
 
@@ -191,6 +201,8 @@ def main() -> None:
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.4, 0.8, 2.0], help="city areas in km^2")
     ap.add_argument("--rig", choices=["five", "gimbal"], default="five")
     ap.add_argument("--spacing", type=float, default=None, help="sample spacing m (default: the config's)")
+    ap.add_argument("--min-observers", type=int, default=None,
+                    help="planning.min_observers (default: the config's; 1 = every observable sample is a hard constraint)")
     ap.add_argument("--no-lp", action="store_true", help="skip the LP lower bound")
     ap.add_argument("--lp-time", type=float, default=120.0, help="HiGHS time limit per city (s)")
     ap.add_argument("--seed", type=int, default=0)
@@ -212,7 +224,9 @@ def main() -> None:
     cfg.rig.kind = args.rig
     if args.spacing is not None:
         cfg.planning.sample_spacing_m = args.spacing
-    print(f"rig {args.rig}, spacing {cfg.planning.sample_spacing_m} m, safe height {cfg.planning.safe_height_m} m, "
+    if args.min_observers is not None:
+        cfg.planning.min_observers = args.min_observers
+    print(f"rig {args.rig}, spacing {cfg.planning.sample_spacing_m} m, min_observers {cfg.planning.min_observers}, safe height {cfg.planning.safe_height_m} m, "
           f"prior radius {cfg.planning.prior_radius_m} m, camera {cfg.camera.width}x{cfg.camera.height} "
           f"hfov {cfg.camera.hfov_deg} deg, method {args.method} vs baseline {args.baseline}")
     for area in args.sizes:
@@ -223,11 +237,13 @@ def main() -> None:
         # method and baseline alternate --repeat times on the shared machine; the minimum counts
         walls: dict[str, list[float]] = {args.method: [], args.baseline: []}
         vis_t: dict[str, list[float]] = {args.method: [], args.baseline: []}
+        cpus: dict[str, list[float]] = {args.method: [], args.baseline: []}
         for rep in range(args.repeat):
             for meth in [args.method] + ([args.baseline] if args.baseline != "none" and rep < args.repeat - 1 else []):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 p_ = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=meth)
                 walls[meth].append(time.perf_counter() - t0)
+                cpus[meth].append(time.process_time() - c0)
                 vis_t[meth].append(p_.timings["visibility"])
         path = p_
         if args.repeat > 1:
@@ -241,18 +257,23 @@ def main() -> None:
             print(f"  [fast] rays {rays} of {ps['pairs']} pairs ({rays / max(ps['pairs'], 1):.3f}): probes "
                   f"{ps['probe_rays']}, undecided {ps['undecided_rays']}, re-checked {ps['recheck_rays']}")
             print("  [fast] visibility split: " + ", ".join(f"{k[2:]} {v:.2f}s" for k, v in ps.items() if k.startswith("t_")))
-        obs = np.asarray(path.units.sum(axis=1)).ravel() > 0
-        print(f"  [{args.method}] every observable sample covered: {bool(path.stats['covered'] == obs.sum())}")
+        print(f"  [{args.method}] process CPU {min(cpus[args.method]):.2f}s (all threads), load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        st = path.stats
+        print(f"  [{args.method}] every constrained sample (seen by >= {st['min_observers']} candidate stations) covered: "
+              f"{st['coverage_of_constrained'] == 1.0}; observable samples covered {st['covered']} / {st['observable']}")
         if args.baseline != "none":
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline)
             walls[args.baseline].append(time.perf_counter() - t0)
+            cpus[args.baseline].append(time.process_time() - c0)
             vis_t[args.baseline].append(base.timings["visibility"])
             if args.repeat > 1:
                 print(f"  [{args.baseline}] totals " + " ".join(f"{w:.2f}" for w in walls[args.baseline]) + " s, visibility "
                       + " ".join(f"{w:.2f}" for w in vis_t[args.baseline]) + " s")
             base.timings["visibility"] = min(vis_t[args.baseline])
             bwall = report(area, source, mesh, base, min(walls[args.baseline]), args.baseline, args)
+            print(f"  [{args.baseline}] process CPU {min(cpus[args.baseline]):.2f}s (all threads)")
             ag = agreement(base.units, path.units)
             vb, vf = base.timings["visibility"], path.timings["visibility"]
             print(f"  {args.method} vs {args.baseline}: total {wall:.2f}s / {bwall:.2f}s = {wall / bwall:.3f}, "

@@ -78,7 +78,8 @@ class PriorPath:
     number of candidate views; ``timings`` seconds per stage; ``stats`` coverage figures;
     ``l_pad`` the padding margin used; ``candidate_index (M,)`` each chosen view's index in the
     candidate set; ``units`` the ``(N, U)`` observation-count matrix the removal ran on (U =
-    candidate stations for 'five', candidate views for 'gimbal')."""
+    candidate stations for 'five', candidate views for 'gimbal'); ``constrained (N,) bool`` the
+    samples whose coverage was a hard constraint (seen by >= ``min_observers`` stations)."""
 
     views: ViewSet
     stop: np.ndarray
@@ -94,6 +95,7 @@ class PriorPath:
     l_pad: float = 0.0
     candidate_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     units: sparse.spmatrix | None = None
+    constrained: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
 def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
@@ -107,7 +109,8 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (n,):
         raise ValueError(f"q must have one value per sample ({n}), got {q.shape}")
-    indptr, indices = a.indptr, a.indices
+    indptr = a.indptr
+    indices = a.indices.astype(np.int64)  # gathers with intp indices skip a conversion per pop
     data = a.data.astype(np.float64)
     col = np.repeat(np.arange(u), np.diff(indptr))
     cover = np.bincount(indices, weights=data, minlength=n)
@@ -150,12 +153,28 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
     """``(N,)`` number of distinct candidate *stations* (capture positions) that observe each
     sample, whatever the unit of removal (a station for the five-camera rig, a view for the
     gimbal)."""
-    a = sparse.csr_matrix(units, dtype=np.float64)
-    a.data[:] = 1.0
     unit_of_view = np.asarray(unit_of_view, np.int64).reshape(-1)
-    station_of_unit = np.zeros(a.shape[1], np.int64)
+    n_units = units.shape[1]
+    station_of_unit = np.zeros(n_units, np.int64)
     station_of_unit[unit_of_view] = np.asarray(station_of_view, np.int64).reshape(-1)
     _, st = np.unique(station_of_unit, return_inverse=True)
+    if len(st) == 0 or int(st.max()) + 1 == n_units:
+        # one station per unit (the five-camera rig): a sample's stations are its stored entries,
+        # when no column stores a sample twice (checked column by column: the last write wins)
+        m = units if sparse.isspmatrix_csc(units) else sparse.csc_matrix(units)
+        stamp = np.zeros(m.shape[0], np.int64)
+        unique = True
+        for j in range(n_units):
+            idx = m.indices[m.indptr[j]:m.indptr[j + 1]]
+            k = np.arange(len(idx))
+            stamp[idx] = k
+            if (stamp[idx] != k).any():
+                unique = False
+                break
+        if unique:
+            return np.bincount(m.indices, minlength=m.shape[0])
+    a = sparse.csr_matrix(units, dtype=np.float64)
+    a.data[:] = 1.0
     onehot = sparse.csr_matrix((np.ones(a.shape[1]), (np.arange(a.shape[1]), st.reshape(-1))),
                                shape=(a.shape[1], int(st.max()) + 1 if a.shape[1] else 0))
     m = (a @ onehot).tocsr()
@@ -229,6 +248,7 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
         timings=timings,
         stats=stats,
         candidate_index=chosen,
+        constrained=constrained,
     )
 
 

@@ -6,8 +6,9 @@ delta(s, v) = 1 iff all of:
   2. within range: |s - C| <= ``max_range``;
   3. incidence: the angle between the sample normal and the ray s -> C is at most
      ``max_incidence_deg`` (back faces are never seen);
-  4. not occluded: the segment from s (offset 5 cm toward the camera) to C hits nothing in
-     the ray-casting scene (open3d ``RaycastingScene.test_occlusions``).
+  4. not occluded: the segment from s (offset 1 cm along its normal and 5 cm toward the
+     camera) to C hits nothing in the ray-casting scene (open3d
+     ``RaycastingScene.test_occlusions``).
 
 Only samples inside a view's footprint are examined. Views are grouped by position (the five
 views of a station share one); the footprint of a group is the xy bounding box of its views'
@@ -15,14 +16,21 @@ frusta cut by the slab [min z, max z] of the samples (the eight points where the
 rays cross the two planes, or the range disc where a ray does not reach the slab within
 ``max_range``). Samples are bucketed in an xy grid sorted by cell, so each footprint row is a
 contiguous index range; the candidate (sample, position) pairs are expanded vectorised, tested
-for range and incidence once per position, then for the frustum of each view at it; one
-occlusion ray per surviving (sample, position) pair serves all views there. Work is chunked
-(``chunk_pairs`` candidate pairs at a time), each chunk one batched ray cast.
+for range and incidence once per position, then for the frustum of each view at it (the
+views that see the pair are kept as a bit mask per pair); one occlusion ray per surviving
+(sample, position) pair serves all views there. Candidates are chunked (``chunk_pairs``
+candidate pairs at a time); the rays of the surviving pairs are built as each chunk passes
+(float32, the arithmetic of ``_occluded``, so every ray is the one the previous
+implementation cast) and cast about 1 M at a time, sorted by sample: rays from one origin
+share the BVH nodes around it, which makes open3d ~1.5x faster than in position order. The answer of each ray is the same in any order (a test in
+``tests/test_planning_visibility.py`` checks the batching against one ray per pair).
 
 ``method`` (every public entry point; ``METHODS``):
   'exact'  the above: box footprints, per-view frustum tests (the reference).
   'culled' the same matrix, less work: each footprint row is cut to the x interval of the
-           union of the views' frustum polygons in that strip (``_row_intervals``), candidate
+           union of the views' frustum polygons in that strip (``_row_intervals``; where all
+           positions share a height and rotations it is tabulated once for one position on
+           5 cm offsets and translated, ``_template_row_intervals``), candidate
            chunks are small (300 k pairs, cache-sized), and where every position holds the same
            rotations in each slot (prior-path stations) the frustum test is a look-up of the
            pair's downward direction (u, v) = (dx, dy) / -dz in a table of view bit masks
@@ -225,12 +233,65 @@ def _direction_lut(rots: np.ndarray, bounds: tuple[float, float, float, float], 
     return code.reshape(-1), float(-half), float(1.0 / step), nl
 
 
+def _mask_dtype(k: int):
+    """Unsigned integer type holding one bit per view slot (at most 64)."""
+    if k > 64:
+        raise ValueError(f"at most 64 views may share one position, got {k}")
+    return np.uint8 if k <= 8 else np.uint16 if k <= 16 else np.uint32 if k <= 32 else np.uint64
+
+
+def _template_row_intervals(vbox: np.ndarray, edges: tuple[np.ndarray, np.ndarray], gviews: np.ndarray,
+                            gpos: np.ndarray, seg_g: np.ndarray, y0: np.ndarray, cell: float,
+                            step: float = 0.05) -> tuple[np.ndarray, np.ndarray] | None:
+    """``_row_intervals`` for strips ``[y0, y0 + cell]`` when every position's footprint union is
+    a translate of the first one's (same height, same rotations per slot, exact polytopes): the
+    intervals of the first position over the strips ``[a_i, a_i + cell + step]``, ``a_i`` on a
+    ``step`` grid, are tabulated once and looked up with the strip's offset from the position
+    (each tabulated strip holds the strip it stands for, so the interval is the same or wider).
+    ``None`` where the translation argument does not hold."""
+    seg, exact = edges
+    if not exact.all() or not np.allclose(gpos[:, 2], gpos[0, 2], rtol=0.0, atol=1e-9):
+        return None
+    slot_ok = gviews >= 0
+    if not slot_ok.all():
+        return None
+    # the first position's polytope edges and boxes, relative to the position
+    rel = seg[gviews] - gpos[:, None, None, None, :2]  # (G, K, 12, 2, 2)
+    if not np.allclose(rel, rel[:1], rtol=0.0, atol=1e-6):
+        return None
+    rbox = vbox[gviews] - np.tile(gpos[:, :2], 2)[:, None, :]
+    ylo, yhi = float(rbox[0, :, 1].min()), float(rbox[0, :, 3].max())
+    a = np.arange(ylo - cell - 2 * step, yhi + 2 * step, step)
+    g0 = gviews[:1]
+    x0, x1 = _row_intervals(vbox - np.tile(gpos[0, :2], 2), (seg - gpos[0, :2], exact), g0,
+                            np.zeros(len(a), np.int64), a, a + cell + step, margin=0.01 + 1e-6)
+    i = np.floor((y0 - gpos[seg_g, 1] - a[0]) / step).astype(np.int64)
+    inside = (i >= 0) & (i < len(a))
+    ic = np.clip(i, 0, len(a) - 1)
+    gx = gpos[seg_g, 0]
+    return np.where(inside, x0[ic] + gx, np.inf), np.where(inside, x1[ic] + gx, -np.inf)
+
+
+def _frustum_bits(rx, ry, rz, rot: np.ndarray, bounds) -> np.ndarray:
+    """``(P,) bool``: the directions (rx, ry, rz) (sample - camera, world) in the frustum of a
+    view of rotation ``rot`` (camera -> world): camera coordinates ``R^T r`` with z > 0 and
+    a_u z <= x <= b_u z, a_v z <= y <= b_v z (no division)."""
+    au, bu, av, bv = bounds
+    R = rot
+    cz = rx * R[0, 2] + ry * R[1, 2] + rz * R[2, 2]
+    cx = rx * R[0, 0] + ry * R[1, 0] + rz * R[2, 0]
+    cy = rx * R[0, 1] + ry * R[1, 1] + rz * R[2, 1]
+    return (cz > 1e-6) & (cx >= au * cz) & (cx <= bu * cz) & (cy >= av * cz) & (cy <= bv * cz)
+
+
 def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
                     params: VisibilityParams, scene, chunk_pairs: int, cull_rows: bool = False,
-                    defer_occlusion: bool = False):
-    """Generator over chunks: yields ``(gviews, samples (P,), groups (P,), inside (P, K))`` --
-    each visible (sample, position) pair with which of the position's K view slots see it;
-    ``gviews (G, K)`` maps slots to view indices (-1 padded)."""
+                    defer_occlusion: bool = False, ray_pairs: int = 1_000_000):
+    """Generator over chunks: yields ``(gviews, samples (P,), groups (P,), mask (P,))`` -- each
+    visible (sample, position) pair and the bit mask (``_mask_dtype``) of the position's K view
+    slots that see it; ``gviews (G, K)`` maps slots to view indices (-1 padded). Pairs come in
+    position order. Occlusion rays are cast ``ray_pairs`` at a time, sorted by sample (rays
+    from one origin share the BVH nodes near the surface)."""
     pts, nrm = _check_inputs(points, normals, views)
     n, nv = len(pts), len(views)
     if n == 0 or nv == 0:
@@ -238,6 +299,7 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     zlo, zhi = float(pts[:, 2].min()), float(pts[:, 2].max())
     gpos, gviews = _position_groups(views.positions)
     ng, k_slots = gviews.shape
+    mdt = _mask_dtype(k_slots)
     vbox = _footprint_boxes(views, camera, zlo, zhi, params)
     valid = gviews >= 0
     safe = np.where(valid, gviews, 0)
@@ -266,8 +328,10 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     seg_g = np.repeat(np.arange(ng), nrows_g)
     seg_y = iy0[seg_g] + (np.arange(len(seg_g)) - np.repeat(np.cumsum(nrows_g) - nrows_g, nrows_g))
     if cull_rows and len(seg_g):
-        sx0, sx1 = _row_intervals(vbox, _footprint_edges(views, camera, zlo, zhi, params), gviews, seg_g,
-                                  lo[1] + seg_y * cell, lo[1] + (seg_y + 1) * cell)
+        edges = _footprint_edges(views, camera, zlo, zhi, params)
+        strip_y0 = lo[1] + seg_y * cell
+        iv = _template_row_intervals(vbox, edges, gviews, gpos, seg_g, strip_y0, cell)
+        sx0, sx1 = iv if iv is not None else _row_intervals(vbox, edges, gviews, seg_g, strip_y0, strip_y0 + cell)
         rx0 = np.clip(np.floor((sx0 - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
         rx1 = np.clip(np.floor((sx1 - lo[0]) / cell), 0, ncol - 1).astype(np.int64)
         empty = ~(sx1 >= sx0) | (sx1 < lo[0]) | (sx0 > lo[0] + ext[0])
@@ -291,6 +355,7 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     m = params.margin_px
     au, bu = (-0.5 + m - pcx) / camera.focal_x, (camera.width - 0.5 - m - pcx) / camera.focal_x
     av, bv = (-0.5 + m - pcy) / camera.focal_y, (camera.height - 0.5 - m - pcy) / camera.focal_y
+    bounds = (au, bu, av, bv)
     cos_inc = math.cos(math.radians(params.max_incidence_deg))
     r2 = params.max_range ** 2
     slot_rot = np.where(gviews >= 0, rot_id[np.maximum(gviews, 0)], -1)  # (G, K)
@@ -301,8 +366,30 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     gx, gy, gz = (np.ascontiguousarray(gpos[:, i] - o3[i], dtype=np.float32) for i in range(3))
     lut = None
     if cull_rows and k_slots <= 7 and (slot_rot >= 0).all() and (slot_rot == slot_rot[:1]).all():
-        lut = _direction_lut(urot[slot_rot[0]], (au, bu, av, bv))
+        code, lo_uv, inv_h, nl = _direction_lut(urot[slot_rot[0]], bounds)
+        # a border of 255 (not certain) around the table: clipped indices need no range test
+        padded = np.full((nl + 2, nl + 2), 255, np.uint8)
+        padded[1:-1, 1:-1] = code.reshape(nl, nl)
+        lut = (padded.reshape(-1), np.float32(lo_uv), np.float32(inv_h), nl)
     urot = urot.astype(np.float32)
+    bits = (np.ones(1, mdt) << np.arange(k_slots).astype(mdt)).astype(mdt)
+
+    # per sorted sample, float32: the sample and its 1 cm normal offset (condition 4, the same
+    # arithmetic as ``_occluded``)
+    pts32 = pts_s.astype(np.float32)
+    off32 = 0.01 * nrm_s.astype(np.float32)
+    # the rays of the pairs that passed conditions 1-3, cast about ray_pairs at a time
+    win = {"rays": np.empty((0, 6), np.float32), "ps": np.empty(0, np.int64), "pg": np.empty(0, np.int64),
+           "mk": np.empty(0, mdt)}
+    fill = 0
+
+    def flush(m: int):
+        ps = win["ps"][:m]
+        o = np.argsort(ps, kind="stable")  # runs of sorted samples, one per position: a cheap merge
+        occ = np.empty(m, bool)
+        occ[o] = _cast_occlusions(scene, win["rays"][o])
+        keep = np.flatnonzero(~occ)
+        return gviews, order[ps[keep]], win["pg"][keep], win["mk"][keep]
 
     # chunks of whole groups, about chunk_pairs candidate pairs each
     csum = np.cumsum(per_group)
@@ -318,62 +405,106 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         off = np.cumsum(ln) - ln
         ps = np.repeat(seg_b[s0:s1] - off, ln) + np.arange(tot)  # sorted sample index
         pg = np.repeat(seg_g[s0:s1], ln)
-        # rel = sample - camera
-        rx, ry, rz = px[ps] - gx[pg], py[ps] - gy[pg], pz[ps] - gz[pg]
-        dist2 = rx * rx + ry * ry + rz * rz
-        cosang = -(rx * nx[ps] + ry * ny[ps] + rz * nz[ps])
-        keep = np.flatnonzero((dist2 <= r2) & (dist2 > 1e-12) & (cosang >= cos_inc * np.sqrt(dist2)))
-        if len(keep) == 0:
-            continue
-        ps, pg, rx, ry, rz = ps[keep], pg[keep], rx[keep], ry[keep], rz[keep]
-        inside = np.zeros((len(ps), k_slots), bool)
-        todo = None  # pairs for the per-view test below (None: all)
+        # rel = sample - camera; conditions 2 (range) and 3 (incidence)
+        rx, ry, rz = px[ps], py[ps], pz[ps]
+        rx -= gx[pg]
+        ry -= gy[pg]
+        rz -= gz[pg]
+        dist2 = rx * rx
+        dist2 += ry * ry
+        dist2 += rz * rz
+        cosang = rx * nx[ps]
+        cosang += ry * ny[ps]
+        cosang += rz * nz[ps]
+        np.negative(cosang, out=cosang)
+        ok = dist2 <= r2
+        ok &= dist2 > 1e-12
+        lim = np.sqrt(dist2)
+        lim *= cos_inc
+        ok &= cosang >= lim
         if lut is not None:
-            code, lo_uv, inv_h, nl = lut
+            # condition 1 by the direction table: (u, v) = (dx, dy) / -dz, 255 where not certain
+            table, lo_uv, inv_h, nl = lut
             down = rz < -1e-3
-            inv = np.where(down, np.float32(-1.0) / np.where(down, rz, np.float32(-1.0)), np.float32(0.0))
-            iu = np.floor((rx * inv - lo_uv) * inv_h)
-            iv = np.floor((ry * inv - lo_uv) * inv_h)
-            ok = down & (iu >= 0) & (iu < nl) & (iv >= 0) & (iv < nl)
-            c = np.full(len(ps), 255, np.uint8)
-            c[ok] = code[iv[ok].astype(np.int64) * nl + iu[ok].astype(np.int64)]
-            inside = (c[:, None] & (np.uint8(1) << np.arange(k_slots, dtype=np.uint8))[None, :]) != 0
-            todo = np.flatnonzero(c == 255)
-            inside[todo] = False
-        for k in range(k_slots):
-            if todo is not None:  # LUT: uniform slots, exact test of the ambiguous pairs only
-                R = urot[slot_rot[0, k]]
-                x, y, z = rx[todo], ry[todo], rz[todo]
-                cx_ = x * R[0, 0] + y * R[1, 0] + z * R[2, 0]
-                cy_ = x * R[0, 1] + y * R[1, 1] + z * R[2, 1]
-                cz_ = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
-                inside[todo, k] = (cz_ > 1e-6) & (cx_ >= au * cz_) & (cx_ <= bu * cz_) & (cy_ >= av * cz_) & (cy_ <= bv * cz_)
+            inv = np.float32(-1.0) / np.where(down, rz, np.float32(-1.0))
+            idx = []
+            for rc in (rx, ry):
+                t = rc * inv
+                t -= lo_uv
+                t *= inv_h
+                np.floor(t, out=t)
+                np.clip(t, -1, nl, out=t)
+                idx.append(t.astype(np.int32))
+            iu, iv = idx
+            iv += 1
+            iv *= nl + 2
+            iv += iu
+            iv += 1
+            mask = np.where(down, table[iv], np.uint8(255)).astype(mdt, copy=False)
+            mask *= ok
+            todo = np.flatnonzero(mask == 255)  # exact test of the uncertain pairs only (uniform slots)
+            if len(todo):
+                t = np.zeros(len(todo), mdt)
+                x_, y_, z_ = rx[todo], ry[todo], rz[todo]
+                for k in range(k_slots):
+                    t[_frustum_bits(x_, y_, z_, urot[slot_rot[0, k]], bounds)] |= bits[k]
+                mask[todo] = t
+            sel = np.flatnonzero(mask)
+            if len(sel) == 0:
                 continue
-            rk = slot_rot[a:b, k]
-            uniform = rk.min() == rk.max()
-            rid = None if uniform else slot_rot[pg, k]
-            for u in ([int(rk[0])] if uniform else np.unique(rid)):
-                if u < 0:
-                    continue
-                sel = slice(None) if uniform else np.flatnonzero(rid == u)
-                R = urot[u]
-                x, y, z = rx[sel], ry[sel], rz[sel]
-                cx_ = x * R[0, 0] + y * R[1, 0] + z * R[2, 0]
-                cy_ = x * R[0, 1] + y * R[1, 1] + z * R[2, 1]
-                cz_ = x * R[0, 2] + y * R[1, 2] + z * R[2, 2]
-                inside[sel, k] = (cz_ > 1e-6) & (cx_ >= au * cz_) & (cx_ <= bu * cz_) & (cy_ >= av * cz_) & (cy_ <= bv * cz_)
-        anyin = np.flatnonzero(inside.any(axis=1))
-        if len(anyin) == 0:
-            continue
-        ps, pg, inside = ps[anyin], pg[anyin], inside[anyin]
+            ps, pg, rx, ry, rz, mask = ps[sel], pg[sel], rx[sel], ry[sel], rz[sel], mask[sel]
+        else:
+            sel = np.flatnonzero(ok)
+            if len(sel) == 0:
+                continue
+            ps, pg, rx, ry, rz = ps[sel], pg[sel], rx[sel], ry[sel], rz[sel]
+            mask = np.zeros(len(ps), mdt)
+            for k in range(k_slots):
+                rk = slot_rot[a:b, k]
+                uniform = rk.min() == rk.max()
+                rid = None if uniform else slot_rot[pg, k]
+                for u in ([int(rk[0])] if uniform else np.unique(rid)):
+                    if u < 0:
+                        continue
+                    s_ = slice(None) if uniform else np.flatnonzero(rid == u)
+                    hit = _frustum_bits(rx[s_], ry[s_], rz[s_], urot[u], bounds)
+                    if uniform:
+                        mask[hit] |= bits[k]
+                    else:
+                        mask[s_[hit]] |= bits[k]
+            anyin = np.flatnonzero(mask)
+            if len(anyin) == 0:
+                continue
+            ps, pg, rx, ry, rz, mask = ps[anyin], pg[anyin], rx[anyin], ry[anyin], rz[anyin], mask[anyin]
         if defer_occlusion:  # the caller casts (sorted sample index, group, slots, sorted -> input index)
-            yield gpos, ps, pg, inside, order, pts_s, nrm_s
+            yield gpos, ps, pg, mask, order, pts_s, nrm_s
             continue
-        if scene is not None:
-            d = -np.stack([rx[anyin], ry[anyin], rz[anyin]], axis=1).astype(np.float32)
-            occ = _occluded(scene, pts_s[ps], d, nrm_s[ps])
-            ps, pg, inside = ps[~occ], pg[~occ], inside[~occ]
-        yield gviews, order[ps], pg, inside
+        if scene is None:
+            yield gviews, order[ps], pg, mask
+            continue
+        m = len(ps)
+        if fill and fill + m > len(win["ps"]):
+            yield flush(fill)
+            fill = 0
+        if m > len(win["ps"]):
+            cap = max(m, int(ray_pairs) + int(chunk_pairs))
+            win = {k: np.empty((cap,) + v.shape[1:], v.dtype) for k, v in win.items()}
+        win["ps"][fill:fill + m] = ps
+        win["pg"][fill:fill + m] = pg
+        win["mk"][fill:fill + m] = mask
+        rays = win["rays"][fill:fill + m]
+        d = np.stack([rx, ry, rz], axis=1)
+        np.negative(d, out=d)  # camera - sample
+        step = d * (0.05 / np.sqrt(np.einsum("ij,ij->i", d, d)))[:, None]  # 5 cm toward the camera
+        step += off32[ps]
+        np.add(pts32[ps], step, out=rays[:, :3])
+        np.subtract(d, step, out=rays[:, 3:])
+        fill += m
+        if fill >= ray_pairs:
+            yield flush(fill)
+            fill = 0
+    if fill:
+        yield flush(fill)
 
 
 #: ray counts (pairs, probe_rays, undecided_rays, recheck_rays) and stage seconds (t_*) of the
@@ -436,16 +567,16 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
     ps_l, pg_l, in_l = [], [], []
     gpos = order = pts_s = nrm_s = None
     # small candidate chunks stay in cache; the rays are cast in chunks of chunk_pairs
-    for gpos, ps, pg, inside, order, pts_s, nrm_s in _visible_blocks(points, normals, views, camera, params, scene,
+    for gpos, ps, pg, mask, order, pts_s, nrm_s in _visible_blocks(points, normals, views, camera, params, scene,
                                                                      min(chunk_pairs, 300_000), cull_rows=True,
                                                                      defer_occlusion=True):
         ps_l.append(ps.astype(np.int32))
         pg_l.append(pg.astype(np.int32))
-        in_l.append(inside)
+        in_l.append(mask)
     if not ps_l:
         return
     gviews = _position_groups(views.positions)[1]
-    ps, pg, inside = np.concatenate(ps_l), np.concatenate(pg_l), np.concatenate(in_l)
+    ps, pg, mask = np.concatenate(ps_l), np.concatenate(pg_l), np.concatenate(in_l)
     del ps_l, pg_l, in_l
     ng, n = len(gpos), len(order)
     t_cand = lap()
@@ -471,7 +602,7 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
     if (npr + 1) * n > 3_000_000_000:  # the probe table would not fit: one ray per pair instead
         occ = _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, np.arange(len(ps)), chunk_pairs)
         keep = np.flatnonzero(~occ)
-        yield gviews, order[ps[keep]], pg[keep].astype(np.int64), inside[keep]
+        yield gviews, order[ps[keep]], pg[keep].astype(np.int64), mask[keep]
         return
     table = np.zeros((npr + 1) * n, np.uint8)  # (probes + 1) x samples bytes
     at_probe = probe[pg]
@@ -506,7 +637,7 @@ def _probe_blocks(points, normals, views, camera, params, scene, chunk_pairs, pr
                        t_candidates=t_cand, t_probe_rays=t_probe, t_votes=t_vote, t_undecided_rays=t_undecided,
                        t_recheck_rays=lap())
     keep = np.flatnonzero(~occ)
-    yield gviews, order[ps[keep]], pg[keep].astype(np.int64), inside[keep]
+    yield gviews, order[ps[keep]], pg[keep].astype(np.int64), mask[keep]
 
 
 def _occluded_pairs(scene, pts_s, nrm_s, gpos, ps, pg, idx, chunk: int) -> np.ndarray:
@@ -529,7 +660,9 @@ def visibility_pairs(points: np.ndarray, normals: np.ndarray, views: ViewSet, ca
     ``None`` skips the occlusion test (conditions 1-3 only)."""
     out_s: list[np.ndarray] = [np.zeros(0, np.int64)]
     out_v: list[np.ndarray] = [np.zeros(0, np.int64)]
-    for gviews, ps, pg, inside in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
+    for gviews, ps, pg, mask in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
+        k = gviews.shape[1]
+        inside = np.unpackbits(mask.reshape(-1, 1).view(np.uint8), axis=1, bitorder="little")[:, :k]
         pi, ki = np.nonzero(inside)
         out_s.append(ps[pi])
         out_v.append(gviews[pg[pi], ki])
@@ -550,18 +683,12 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     pts, _ = _check_inputs(points, normals, views)
     table = _position_groups(views.positions)[1] if len(views) else np.zeros((0, 1), np.int64)
     k = table.shape[1]
-    if k > 64:
-        raise ValueError(f"at most 64 views may share one position, got {k}")
-    dtype = np.uint8 if k <= 8 else np.uint16 if k <= 16 else np.uint32 if k <= 32 else np.uint64
-    weights = (np.ones(1, dtype) << np.arange(k).astype(dtype)).astype(dtype)
+    dtype = _mask_dtype(k)
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, dtype)]
-    for _, ps, pg, inside in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
+    for _, ps, pg, mask in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
         rows.append(ps)
         cols.append(pg)
-        if k <= 8:
-            vals.append(np.packbits(inside, axis=1, bitorder="little").reshape(-1).astype(dtype, copy=False))
-        else:
-            vals.append(np.bitwise_or.reduce(np.where(inside, weights[None, :], 0).astype(dtype), axis=1))
+        vals.append(mask.astype(dtype, copy=False))
     # blocks arrive in position order: the CSC structure is the pairs themselves
     cols_a = np.concatenate(cols)
     rows_a = np.concatenate(rows)
@@ -610,11 +737,18 @@ def expand_slots(mask: sparse.spmatrix, table: np.ndarray, views: np.ndarray) ->
     return sparse.csr_matrix((np.ones(len(r), bool), (r, c)), shape=(mask.shape[0], len(views)))
 
 
+def _cast_occlusions(scene, rays: np.ndarray) -> np.ndarray:
+    """``(P,)`` True where the segment ``rays[:, :3]`` -> ``rays[:, :3] + rays[:, 3:]`` (``(P, 6)
+    float32``) hits the scene."""
+    import open3d as o3d
+
+    return scene.test_occlusions(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, np.float32)),
+                                 tnear=0.0, tfar=1.0).numpy()
+
+
 def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
     """``(P,)`` True where the segment from sample s toward the camera at s + d is blocked
     (the segment starts 5 cm toward the camera and 1 cm off the surface)."""
-    import open3d as o3d
-
     d = d.astype(np.float32)
     step = d * (0.05 / np.sqrt(np.einsum("ij,ij->i", d, d)))[:, None] + 0.01 * n.astype(np.float32)
     rays = np.empty((len(s), 6), np.float32)
@@ -622,7 +756,7 @@ def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
     rays[:, :3] += step
     rays[:, 3:] = d
     rays[:, 3:] -= step
-    return scene.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=1.0).numpy()
+    return _cast_occlusions(scene, rays)
 
 
 def visibility_matrix(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,

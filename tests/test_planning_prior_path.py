@@ -134,3 +134,21 @@ def test_min_observers_relaxes_only_fragile_samples(tmp_path, rig):
     assert loose.stats["constrained"] <= loose.stats["observable"]
     assert len(loose.stop_positions) <= len(strict.stop_positions)
     assert loose.stats["coverage_of_observable"] >= 0.9
+
+
+def test_observing_stations_counts_distinct_stations():
+    from planning.prior_path import observing_stations
+
+    rng = np.random.default_rng(4)
+    dense = (rng.random((300, 40)) < 0.2) * rng.integers(1, 6, (300, 40))
+    units = sparse.csc_matrix(dense)
+    # one station per unit (five-camera rig): distinct stations = nonzero units of the row
+    views = np.repeat(np.arange(40), 5)
+    assert np.array_equal(observing_stations(units, views, views), (dense > 0).sum(axis=1))
+    # units (views) sharing stations: stations 0..9, four views each
+    assert np.array_equal(observing_stations(units, np.arange(40) // 4, np.arange(40)),
+                          (dense.reshape(300, 10, 4) > 0).any(axis=2).sum(axis=1))
+    # a column storing a sample twice still counts the station once
+    dup = sparse.csc_matrix((np.ones(5), np.array([0, 0, 1, 2, 0]), np.array([0, 2, 4, 5])), shape=(3, 3))
+    assert dup.nnz == 5
+    assert list(observing_stations(dup, np.arange(3), np.arange(3))) == [2, 1, 1]

@@ -163,7 +163,8 @@ def test_culled_matches_exact_with_occlusion(box_bundle):
         visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="quick")
 
 
-def test_fast_visibility_keeps_samples_behind_a_wall_hidden():
+@pytest.mark.parametrize("method", ["exact", "culled", "fast"])
+def test_samples_behind_a_wall_stay_hidden(method):
     from planning.visibility import position_visibility
 
     mesh = boxes_mesh([(-1.0, -60.0, 1.0, 60.0, 60.0)])
@@ -171,7 +172,7 @@ def test_fast_visibility_keeps_samples_behind_a_wall_hidden():
     pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
     nrm = np.tile([0.0, 0.0, 1.0], (len(pts), 1))
     v = candidate_views(np.vstack([pts, pts * [-1, 1, 1]]), 120.0, 15.0, 30.0, seed=1)
-    mask, table = position_visibility(pts, nrm, v, CAM, VisibilityParams(), mesh.raycasting_scene(), method="fast")
+    mask, table = position_visibility(pts, nrm, v, CAM, VisibilityParams(), mesh.raycasting_scene(), method=method)
     m = mask.tocoo()
     stations = v.positions[table[:, 0]]
     s, c = pts[m.row], stations[m.col]
@@ -182,3 +183,61 @@ def test_fast_visibility_keeps_samples_behind_a_wall_hidden():
     behind = (c[:, 0] > -1.0) & (z < 59.0) & (np.abs(y) < 59.0)
     assert m.nnz > 1000 and (c[:, 0] > 5.0).any()  # stations east of the wall do see some samples
     assert not behind.any()
+
+
+def test_template_row_intervals_hold_each_positions_intervals():
+    """The tabulated strip intervals of one station, translated, contain every station's own."""
+    from planning import visibility as V
+    from planning.candidate_views import views_at
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-300, 300, (60, 2))
+    v = views_at(np.column_stack([xy, np.full(60, 120.0)]), 30.0)
+    params = VisibilityParams()
+    gpos, gviews = V._position_groups(v.positions)
+    vbox = V._footprint_boxes(v, CAM, -3.0, 80.0, params)
+    edges = V._footprint_edges(v, CAM, -3.0, 80.0, params)
+    seg_g = np.repeat(np.arange(len(gpos)), 200)
+    y0 = gpos[seg_g, 1] + rng.uniform(-400, 400, len(seg_g))
+    t0, t1 = V._template_row_intervals(vbox, edges, gviews, gpos, seg_g, y0, 3.7)
+    r0, r1 = V._row_intervals(vbox, edges, gviews, seg_g, y0, y0 + 3.7)
+    has = r1 >= r0
+    assert has.sum() > 1000 and (~has).sum() > 1000  # strips through and beside the footprints
+    assert (t0[has] <= r0[has]).all() and (t1[has] >= r1[has]).all()
+    assert np.max(r0[has] - t0[has]) < 0.1 and np.max(t1[has] - r1[has]) < 0.1  # a 5 cm wider strip
+    # stations at two heights have footprints of two sizes: no template
+    v2 = views_at(np.column_stack([xy, 120.0 + np.arange(60) % 2]), 30.0)
+    g2, gv2 = V._position_groups(v2.positions)
+    assert V._template_row_intervals(V._footprint_boxes(v2, CAM, -3.0, 80.0, params),
+                                     V._footprint_edges(v2, CAM, -3.0, 80.0, params), gv2, g2,
+                                     np.zeros(3, np.int64), np.zeros(3), 3.7) is None
+
+
+def test_sorted_ray_batches_match_one_ray_per_pair(box_bundle):
+    """Rays cast in small windows, sorted by sample, give each pair its own ray's answer."""
+    from scipy import sparse
+
+    from planning import visibility as V
+
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 3.0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0, seed=2)
+    scene = m.raycasting_scene()
+    params = VisibilityParams()
+    blocks = list(V._visible_blocks(s.points, s.normals, v, CAM, params, scene, 20_000, cull_rows=True, ray_pairs=30_000))
+    assert len(blocks) > 5
+    table = blocks[0][0]
+    got = sparse.csr_matrix((np.concatenate([b[3] for b in blocks]).astype(np.int64),
+                             (np.concatenate([b[1] for b in blocks]), np.concatenate([b[2] for b in blocks]))),
+                            shape=(len(s), len(table)))
+    # reference: conditions 1-3 without a scene, then one unsorted ray per pair
+    free = list(V._visible_blocks(s.points, s.normals, v, CAM, params, None, 20_000, cull_rows=True))
+    si, gi = np.concatenate([b[1] for b in free]), np.concatenate([b[2] for b in free])
+    mk = np.concatenate([b[3] for b in free]).astype(np.int64)
+    gpos = v.positions[table[:, 0]]
+    occ = V._occluded(scene, s.points[si], gpos[gi] - s.points[si], s.normals[si])
+    assert 0.1 < occ.mean() < 0.9
+    ref = sparse.csr_matrix((mk[~occ], (si[~occ], gi[~occ])), shape=got.shape)
+    assert ref.nnz > 10_000
+    # the reference takes camera - sample in float64, the planner in float32: a grazing ray may flip
+    assert (got != ref).nnz <= 1e-4 * ref.nnz
