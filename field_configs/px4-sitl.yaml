@@ -1,5 +1,8 @@
 # Revisit against a real PX4 SITL on this machine (PX4 v1.16, `make px4_sitl sihsim_quadx`).
 # PX4 SITL sends MAVLink to UDP 14540 for an offboard API: listen there.
+# For the demo scene put the SITL at the scene origin and slow its battery drain, once in
+# the PX4 shell (saved; restart PX4): param set SIH_LOC_LAT0 60.1699; param set SIH_LOC_LON0
+# 24.9384; param set SIH_LOC_H0 12; param set SIM_BAT_DRAIN 1200 (docs/vehicle.md).
 name: px4-sitl
 camera:
   width: 1280

@@ -35,7 +35,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -86,28 +86,38 @@ class Segment:
                 "wp_index": self.wp_index, "release_index": self.release_index}
 
 
+def _amsl(item: mi.MissionItem) -> mi.MissionItem:
+    """The same waypoint with ``z`` as metres AMSL (MAV_FRAME_GLOBAL_INT), rounded to the
+    float32 the wire carries (so the items compare equal to what the vehicle holds)."""
+    return replace(item, frame=mi.FRAME_GLOBAL_INT, z=float(np.float32(item.z)))
+
+
 def build_segment(stops: list[SegmentStop], geo, home_enu: np.ndarray, *, uid: int = 0,
                   climb_to: float | None = None, hold_s: float = HOLD_S) -> Segment:
-    """Mission items of ``stops`` (ENU -> WGS84 through ``geo``, altitude relative to
-    ``home_enu``). ``climb_to``: ENU height of a first waypoint straight above home (the
-    first segment after take-off: climb vertically, then fly level)."""
+    """Mission items of ``stops`` (ENU -> WGS84 through ``geo``). Waypoint altitudes are
+    AMSL (MAV_FRAME_GLOBAL_INT), not relative to home: PX4 re-sets its home when it
+    arms, with the altitude its estimator has then (PX4 SITL SIH: 2.8 m below the home
+    read before arming), and a relative altitude computed from the earlier home put
+    every stop that far off. ``home_enu`` places the climb waypoint. ``climb_to``: ENU
+    height of a first waypoint straight above home (the first segment after take-off:
+    climb vertically, then fly level)."""
     if not stops:
         raise ValueError("a segment needs at least one stop")
     home = np.asarray(home_enu, dtype=np.float64).reshape(3)
     items: list[mi.MissionItem] = []
     if climb_to is not None:
         lla = geo.enu2geodetic(np.array([[home[0], home[1], climb_to]]))[0]
-        items.append(mi.waypoint(lla[0], lla[1], float(climb_to - home[2]), hold_s=0.0, accept_radius_m=ACCEPT_RADIUS_M))
+        items.append(_amsl(mi.waypoint(lla[0], lla[1], float(lla[2]), hold_s=0.0, accept_radius_m=ACCEPT_RADIUS_M)))
     lla = geo.enu2geodetic(np.array([s.position for s in stops]))
     wp_index, release_index = [], []
-    for s, (lat, lon, _) in zip(stops, lla):
+    for s, (lat, lon, alt) in zip(stops, lla):
         if s.gimbal_pitch_deg is not None:
             items.append(mi.gimbal_pitch_yaw(float(s.gimbal_pitch_deg), 0.0))
         wp_index.append(len(items))
         yaw = float(s.yaw_deg) % 360.0
         yaw = yaw - 360.0 if yaw > 180.0 else yaw
-        items.append(mi.waypoint(float(lat), float(lon), float(s.position[2] - home[2]), hold_s=hold_s,
-                                 accept_radius_m=ACCEPT_RADIUS_M, yaw_deg=yaw))
+        items.append(_amsl(mi.waypoint(float(lat), float(lon), float(alt), hold_s=hold_s,
+                                       accept_radius_m=ACCEPT_RADIUS_M, yaw_deg=yaw)))
         release_index.append(len(items))
         items.append(mi.image_capture(1))
     return Segment(list(stops), mi.renumber(items), wp_index, release_index, uid)

@@ -16,6 +16,11 @@ Telemetry, Action, Param) for the mission controller (architecture.md:
   (timeout, lost final MISSION_ACK, protocol error) is checked by download and retried;
   an explicit rejection (MISSION_ACK DENIED, INVALID...) raises ``UploadRejected`` at
   once. The autopilot keeps flying its old mission whenever the upload fails.
+- Mission progress from the autopilot's own MISSION_CURRENT (seq, total, mission_state),
+  read raw through MavlinkDirect: ``mission_current`` is the item flown, ``mission_total``
+  once MISSION_STATE_COMPLETE. (MAVSDK's mission_progress also counts MISSION_ITEM_REACHED,
+  which PX4 repeats at 1 Hz for the last item reached: its ``current`` jumps back and
+  forth, e.g. after a ``set_current`` past an unfinished hold.)
 - Actions: arm, disarm, takeoff, start / pause mission, set_current, goto_location,
   return_to_launch, land, hold; parameters; geofence (FENCE polygon + GF_MAX_VER_DIST).
 Every failure is a ``VehicleError`` (or a subclass) with a message naming the call.
@@ -24,6 +29,7 @@ Every failure is a ``VehicleError`` (or a subclass) with a message naming the ca
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
@@ -32,6 +38,8 @@ from typing import Any, AsyncIterator, Awaitable, Callable, Sequence
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync, MavlinkDirectError
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkMessage as _DirectMessage
 from mavsdk.asyncio.plugins.mission_raw import MissionItem as _RawItem
 from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync, MissionRawError
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
@@ -40,6 +48,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from mission.errors import RevisitError
 from mission.mission_items import (
     MISSION_TYPE_MISSION,
+    NAV_COMMANDS,
     MissionItem,
     fence_polygon,
     renumber,
@@ -144,6 +153,26 @@ def _from_raw(r: Any) -> MissionItem:
                        int(r.mission_type))
 
 
+# PX4's navigator applies a PARAM_SET on its next parameter_update; a command that depends on
+# the new value waits this long after the read-back (see ``Vehicle.takeoff``).
+TAKEOFF_PARAM_SETTLE_S = 1.0
+
+# PX4 streams MISSION_CURRENT at 1 Hz; how long ``upload_mission`` waits for the new one.
+MISSION_CURRENT_WAIT_S = 1.5
+
+MISSION_STATE_COMPLETE = 5  # MAVLink MISSION_STATE: the last item was reached
+
+# MAV_FRAME_GLOBAL / GLOBAL_RELATIVE_ALT / GLOBAL_TERRAIN_ALT and their *_INT twins name the
+# same frame (the _INT ones only say x / y travel as degE7). PX4 stores the frame without
+# the distinction and answers a MISSION_REQUEST_INT with the _INT one (a FENCE vertex sent in
+# frame 0 downloads in frame 5): the upload check compares frames modulo that.
+_INT_FRAME = {0: 5, 3: 6, 10: 11}
+
+
+def _as_int_frames(items: Sequence[MissionItem]) -> list[MissionItem]:
+    return [replace(it, frame=_INT_FRAME.get(it.frame, it.frame)) for it in items]
+
+
 def _result_name(exc: BaseException) -> str:
     res = getattr(exc, "result", None)
     return getattr(res, "name", None) or str(res or type(exc).__name__)
@@ -168,6 +197,12 @@ class Vehicle:
         self._telemetry = TelemetryAsync(system)
         self._action = ActionAsync(system)
         self._param = ParamAsync(system)
+        self._direct = MavlinkDirectAsync(system)
+        self._items: list[MissionItem] | None = None  # the mission the vehicle holds, when known
+        self._mc_count = 0  # MISSION_CURRENT messages received
+        self._mc_seq = -1   # seq of the latest one
+        self._mc_total = -1  # its total as sent (0xFFFF: no mission)
+        self._system_id: int | None = None
         self._state = VehicleState(time_s=time.monotonic(), connected=True)
         self._known_total = -1
         self._transfer_lock = asyncio.Lock()  # one mission transfer at a time (MAVSDK answers BUSY otherwise)
@@ -195,6 +230,10 @@ class Vehicle:
             mavsdk.destroy()
             raise
         vehicle = cls(mavsdk, system, url, call_timeout_s)
+        try:
+            vehicle._system_id = int(await system.get_system_id())
+        except Exception:  # pragma: no cover - binding without the call: take any sender
+            vehicle._system_id = None
         vehicle._start_streams()
         log.info("connected to autopilot on %s", url)
         return vehicle
@@ -208,7 +247,7 @@ class Vehicle:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
-        for plugin in (self._mission, self._telemetry, self._action, self._param):
+        for plugin in (self._mission, self._telemetry, self._action, self._param, self._direct):
             try:
                 plugin.destroy()
             except Exception:  # pragma: no cover - best effort on shutdown
@@ -236,7 +275,7 @@ class Vehicle:
             q.put_nowait(self._state)
 
     def _start_streams(self) -> None:
-        tel, mis = self._telemetry, self._mission
+        tel = self._telemetry
 
         def on_position(p: Any) -> dict[str, Any]:
             return dict(lat_deg=p.latitude_deg, lon_deg=p.longitude_deg, abs_alt_m=p.absolute_altitude_m,
@@ -261,9 +300,12 @@ class Vehicle:
             return dict(global_position_ok=bool(h.is_global_position_ok), home_position_ok=bool(h.is_home_position_ok),
                         armable=bool(h.is_armable))
 
-        def on_progress(p: Any) -> dict[str, Any]:
-            total = int(p.total) if int(p.total) > 0 else self._known_total
-            return dict(mission_current=int(p.current), mission_total=total)
+        def on_mission_current(m: Any) -> dict[str, Any]:
+            return self._on_mission_current(m)
+
+        def mission_current_stream() -> AsyncIterator[Any]:
+            return self._direct.subscribe_message("MISSION_CURRENT")
+        mission_current_stream.__name__ = "subscribe_mission_current"
 
         streams: list[tuple[Callable[[], AsyncIterator[Any]], Callable[[Any], dict[str, Any]]]] = [
             (tel.subscribe_position, on_position),
@@ -275,11 +317,32 @@ class Vehicle:
             (tel.subscribe_in_air, lambda a: dict(in_air=bool(a))),
             (tel.subscribe_home, on_home),
             (tel.subscribe_health, on_health),
-            (mis.subscribe_mission_progress, on_progress),
+            (mission_current_stream, on_mission_current),
             (self._system.is_connected_state, lambda c: dict(connected=bool(c))),
         ]
         for sub, conv in streams:
             self._tasks.append(asyncio.create_task(self._pump(sub, conv), name=f"vehicle:{sub.__name__}"))
+
+    def _on_mission_current(self, m: Any) -> dict[str, Any]:
+        """MISSION_CURRENT -> ``mission_current`` / ``mission_total``. ``total`` 65535 (PX4:
+        no mission) is 0; 0 from an autopilot without the field: the last size known here.
+        ``mission_state`` 5 (COMPLETE): ``mission_current = total`` (``mission_finished``);
+        PX4 keeps ``seq`` at the last item then."""
+        if self._system_id is not None and int(getattr(m, "system_id", self._system_id)) != self._system_id:
+            return {}
+        f = json.loads(m.fields_json) if isinstance(m.fields_json, str) else dict(m.fields_json)
+        seq, total, state = int(f.get("seq", -1)), int(f.get("total", 0)), int(f.get("mission_state", 0))
+        if total == 0xFFFF:
+            total = 0
+        elif total == 0:
+            total = self._known_total
+        else:
+            self._known_total = total
+        self._mc_count += 1
+        self._mc_seq = seq
+        self._mc_total = int(f.get("total", 0))
+        current = total if (state == MISSION_STATE_COMPLETE and total > 0) else seq
+        return dict(mission_current=current, mission_total=total)
 
     async def _pump(self, subscribe: Callable[[], AsyncIterator[Any]], convert: Callable[[Any], dict[str, Any]]) -> None:
         try:
@@ -336,7 +399,7 @@ class Vehicle:
             return await asyncio.wait_for(coro, t)
         except asyncio.TimeoutError:
             raise VehicleTimeout(f"{what}: no result within {t:g} s", "TIMEOUT") from None
-        except (MissionRawError, ActionError, ParamError, MavsdkError) as exc:
+        except (MissionRawError, ActionError, ParamError, MavlinkDirectError, MavsdkError) as exc:
             name = _result_name(exc)
             cls = VehicleTimeout if name == "TIMEOUT" else VehicleError
             raise cls(f"{what} failed: {name}", name) from None
@@ -347,6 +410,7 @@ class Vehicle:
         items = await self._call("download_mission", self._mission.download_mission())
         out = [_from_raw(r) for r in items]
         self._known_total = len(out)
+        self._items = out
         return out
 
     async def upload_mission(self, items: Sequence[MissionItem], *, verify: bool = True, attempts: int = 3) -> list[MissionItem]:
@@ -356,16 +420,35 @@ class Vehicle:
         items. Retried up to ``attempts`` times while unconfirmed; ``UploadRejected``
         on an explicit refusal. PX4 (and sitl-lite) restart a mission uploaded in
         MISSION mode at item 0 at once: follow with ``set_current`` to resume.
+        On return the state holds a MISSION_CURRENT heard after the transfer (up to
+        ``MISSION_CURRENT_WAIT_S``: PX4 streams it at 1 Hz and sends none on a new
+        mission), so ``mission_current`` is the new mission's index, not the old one's.
         Returns the items as sent."""
         if not items:
             raise VehicleError("upload_mission: empty mission (use clear_mission)")
         if any(it.mission_type != MISSION_TYPE_MISSION for it in items):
             raise VehicleError("upload_mission: items must have mission_type MISSION")
         sent = renumber(items)
+        heard_before, total_before = self._mc_count, self._mc_total
         await self._transfer("upload_mission", sent, self._mission.upload_mission, verify, attempts,
                              self._mission.download_mission)
         self._known_total = len(sent)
+        self._items = sent
+        heard = self._mc_count
         self._update(mission_total=len(sent))
+
+        def fresh(_: VehicleState) -> bool:
+            if self._mc_total == 0:  # an autopilot without MISSION_CURRENT.total: any newer one
+                return self._mc_count > heard
+            if self._mc_total != len(sent):
+                return False
+            # sitl-lite sends it before the MISSION_ACK; PX4 only on its next 1 Hz beat
+            return self._mc_count > heard or (self._mc_count > heard_before and total_before != len(sent))
+
+        try:
+            await self.wait_for(fresh, MISSION_CURRENT_WAIT_S, "MISSION_CURRENT of the new mission")
+        except VehicleTimeout:
+            log.debug("upload_mission: no MISSION_CURRENT of the new mission within %g s", MISSION_CURRENT_WAIT_S)
         return sent
 
     async def _transfer(self, what: str, sent: list[MissionItem], upload: Callable[[list[_RawItem]], Awaitable[Any]],
@@ -394,7 +477,7 @@ class Vehicle:
             except VehicleError as exc:
                 last = exc
                 continue
-            if same_mission(held, sent):
+            if same_mission(_as_int_frames(held), _as_int_frames(sent)):
                 return
             last = VehicleError(f"{what}: the vehicle holds {len(held)} items that differ from the {len(sent)} sent",
                                 "MISMATCH")
@@ -413,18 +496,41 @@ class Vehicle:
     async def clear_mission(self) -> None:
         await self._call("clear_mission", self._mission.clear_mission())
         self._known_total = 0
+        self._items = []
 
-    async def set_current(self, index: int) -> None:
-        """Fly item ``index`` next (MISSION_SET_CURRENT, confirmed by MISSION_CURRENT)."""
+    async def set_current(self, index: int, *, attempts: int = 3, confirm_s: float = 1.5) -> None:
+        """Fly item ``index`` next: MISSION_SET_CURRENT, confirmed by a MISSION_CURRENT heard
+        after it with ``seq`` from ``index`` to the first NAV item at or after it.
+
+        Not MAVSDK's ``set_current_mission_item``: that waits for MISSION_CURRENT.seq ==
+        index and re-sends MISSION_SET_CURRENT each second until it sees it. PX4 runs
+        DO items (IMAGE_START_CAPTURE, gimbal) at once and reports the next NAV item, so
+        a jump to a DO item was never confirmed and each re-send jumped back and fired the
+        camera again (PX4 SITL: ~1 capture per second until the call timed out). A
+        ``VehicleTimeout`` after ``attempts`` sends without a confirming MISSION_CURRENT."""
         if index < 0:
             raise VehicleError(f"set_current: index must be >= 0, got {index}")
-        try:
-            await self._call(f"set_current({index})", self._mission.set_current_mission_item(index))
-        except VehicleError as exc:
-            if exc.result != "INVALID_ARGUMENT" or self._known_total <= index:
-                raise
-            await self.download_mission()  # MAVSDK lost the mission size: learn it and retry
-            await self._call(f"set_current({index})", self._mission.set_current_mission_item(index))
+        if self._items is None:
+            await self.download_mission()
+        items = self._items or []
+        if index >= len(items):
+            raise VehicleError(f"set_current({index}): the vehicle holds {len(items)} items", "INVALID_ARGUMENT")
+        last_ok = next((k for k in range(index, len(items)) if items[k].command in NAV_COMMANDS), len(items) - 1)
+        sysid = self._system_id if self._system_id is not None else 1
+        msg = _DirectMessage("MISSION_SET_CURRENT", target_system_id=sysid, target_component_id=1,
+                             fields_json=json.dumps({"target_system": sysid, "target_component": 1, "seq": int(index)}))
+        for _ in range(max(1, attempts)):
+            heard = self._mc_count
+            await self._call(f"set_current({index})", self._direct.send_message(msg))
+            try:
+                await self.wait_for(lambda st: self._mc_count > heard and index <= self._mc_seq <= last_ok, confirm_s,
+                                    f"MISSION_CURRENT after set_current({index})")
+                return
+            except VehicleTimeout:
+                if self._mc_count > heard and self._mc_seq > last_ok:
+                    return  # heard past the NAV item: it was reached at once (already there, no hold)
+        raise VehicleTimeout(f"set_current({index}): no MISSION_CURRENT in {index}..{last_ok} after {attempts} sends "
+                             f"(last seq {self._mc_seq})", "TIMEOUT")
 
     async def start_mission(self) -> None:
         """Fly the uploaded mission (mode MISSION) from its current item."""
@@ -460,11 +566,24 @@ class Vehicle:
         await self._call("disarm", self._action.disarm())
 
     async def takeoff(self, altitude_m: float | None = None) -> None:
-        """Take off to ``altitude_m`` above home (sets MIS_TAKEOFF_ALT), then hold."""
+        """Take off to ``altitude_m`` above home (sets MIS_TAKEOFF_ALT), then hold.
+
+        MAVSDK's NAV_TAKEOFF carries no altitude (param7 NaN), so PX4 climbs to
+        MIS_TAKEOFF_ALT as its navigator knows it. A NAV_TAKEOFF sent right after the
+        PARAM_SET races the navigator's parameter update: PX4 SITL answered "Using default
+        takeoff altitude: 2.5 m" and stopped at 2.5 m. So a changed value is read back and
+        given ``TAKEOFF_PARAM_SETTLE_S`` to reach the navigator before the command."""
         if altitude_m is not None:
             if not (math.isfinite(altitude_m) and altitude_m > 0):
                 raise VehicleError(f"takeoff: altitude must be > 0 m, got {altitude_m}")
-            await self._call("set_takeoff_altitude", self._action.set_takeoff_altitude(float(altitude_m)))
+            held = await self._call("get_takeoff_altitude", self._action.get_takeoff_altitude())
+            if not math.isclose(float(held), float(altitude_m), abs_tol=0.05):
+                await self._call("set_takeoff_altitude", self._action.set_takeoff_altitude(float(altitude_m)))
+                held = await self._call("get_takeoff_altitude", self._action.get_takeoff_altitude())
+                if not math.isclose(float(held), float(altitude_m), abs_tol=0.05):
+                    raise VehicleError(f"takeoff: the vehicle holds take-off altitude {float(held):g} m, "
+                                       f"not the {altitude_m:g} m set")
+                await asyncio.sleep(TAKEOFF_PARAM_SETTLE_S)
         await self._call("takeoff", self._action.takeoff())
 
     async def hold(self) -> None:

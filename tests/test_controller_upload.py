@@ -62,7 +62,11 @@ def test_segment_items_per_rig():
     five = build_segment(stops([10, 0, 40], [20, 0, 40]), GEO, HOME, climb_to=40.0)
     assert [it.command for it in five.items] == [16, 16, 2000, 16, 2000]
     assert five.wp_index == [1, 3] and five.release_index == [2, 4]
-    assert five.items[1].param1 == HOLD_S and five.items[1].z == pytest.approx(40.0) and five.items[0].param1 == 0.0
+    # altitudes AMSL (MAV_FRAME_GLOBAL_INT): PX4 re-sets home when it arms, a relative
+    # altitude computed from the home read before would put every stop that far off
+    alt40 = float(GEO.enu2geodetic(np.array([[10.0, 0.0, 40.0]]))[0][2])
+    assert five.items[1].frame == 5 and five.items[1].z == pytest.approx(alt40, abs=1e-4)
+    assert five.items[1].param1 == HOLD_S and five.items[0].param1 == 0.0
     assert [it.seq for it in five.items] == list(range(5)) and five.items[0].current == 1
     gim = build_segment([SegmentStop(3, np.array([0, 10, 30.0]), 270.0, -60.0)], GEO, HOME)
     assert [it.command for it in gim.items] == [1000, 16, 2000]

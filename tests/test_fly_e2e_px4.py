@@ -1,7 +1,13 @@
-"""``revisit fly`` on the demo scene against a real PX4 SITL (v1.16: ``make px4_sitl
-sihsim_quadx`` or ``make px4_sitl gz_x500``), with the camera node's sim back end over a
-loopback Zenoh bus. ``REVISIT_PX4_SITL`` names the MAVSDK URL (``udpin://0.0.0.0:14540``);
-skipped otherwise. See docs/controller.md."""
+"""``revisit fly`` on the demo scene against a real PX4 SITL (SIH, ``make px4_sitl
+sihsim_quadx``), with the camera node's sim back end over a loopback Zenoh bus.
+``REVISIT_PX4_SITL`` names the MAVSDK URL (``udpin://0.0.0.0:14540``); skipped otherwise.
+
+The SITL must stand at the demo scene (its origin 60.1699 N, 24.9384 E, 12 m AMSL) and
+keep its battery for a few minutes: in the PX4 shell, once (saved with the parameters),
+``param set SIH_LOC_LAT0 60.1699; param set SIH_LOC_LON0 24.9384; param set SIH_LOC_H0 12;
+param set SIM_BAT_DRAIN 1200`` and restart PX4 (SIM_BAT_DRAIN = 60 s by default empties the
+simulated battery to 50 % within a minute of flight, below Revisit's reserve). Flown in
+about 5 min of wall time (PX4 SIH runs at real time). See docs/vehicle.md."""
 
 from __future__ import annotations
 

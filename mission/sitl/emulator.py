@@ -264,21 +264,19 @@ def reported_hold_enu(geo: Any, home_enu: Sequence[float], position: Sequence[fl
     with home at ``home_enu`` (``geo``: the scene bundle's ``planning.scene.Geo``).
 
     The chain, each step as the wire carries it: latitude / longitude rounded to the
-    mission item's 1e-7 deg (MISSION_ITEM_INT x, y), the altitude above home to its float32
-    ``z``; the emulator flies there exactly (``_fly_to`` lands on the target once it is
+    mission item's 1e-7 deg (MISSION_ITEM_INT x, y), the altitude AMSL (the waypoints'
+    MAV_FRAME_GLOBAL_INT) to its float32 ``z``; the emulator flies there exactly (``_fly_to`` lands on the target once it is
     within one step) and reports 1e-7 deg and millimetres AMSL. The camera node reading the
     pose from MAVLink (``mission.camera_node.MavlinkPose``) gets exactly this point, a few
     millimetres from ``position``; a rehearsal that renders at it sees the flight's frames
     bit for bit (``tests/test_fly_demo_e2e.py``)."""
     import numpy as np
 
-    home = np.asarray(home_enu, np.float64).reshape(3)
     p = np.asarray(position, np.float64).reshape(3)
-    home_alt = float(geo.enu2geodetic(home[None])[0][2])
-    lat, lon, _ = geo.enu2geodetic(p[None])[0]
-    z_rel = float(np.float32(p[2] - home[2]))                  # MISSION_ITEM_INT z (float32)
+    lat, lon, alt = geo.enu2geodetic(p[None])[0]
+    z = float(np.float32(alt))                                    # MISSION_ITEM_INT z (float32, AMSL)
     lat_r, lon_r = int(round(lat * 1e7)) * 1e-7, int(round(lon * 1e7)) * 1e-7
-    alt_r = int(round((home_alt + z_rel) * 1000)) * 1e-3          # GLOBAL_POSITION_INT alt (mm)
+    alt_r = int(round(z * 1000)) * 1e-3                           # GLOBAL_POSITION_INT alt (mm)
     return geo.geodetic2enu(np.array([[lat_r, lon_r, alt_r]]))[0]
 
 
