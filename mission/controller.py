@@ -667,7 +667,9 @@ class MissionController:
         await self._vcall("upload_geofence", self.vehicle.upload_geofence, [(float(a), float(b)) for a, b, _ in fence_lla],
                           max_alt_m=cfg.vehicle.max_altitude_m)
         self.record("geofence", vertices=len(fence_lla), max_alt_m=cfg.vehicle.max_altitude_m)
-        cruise_rel = float(nxt.position[2] - self.home[2])
+        # PX4 climbs about 1 m above its return altitude, keeps it across restarts, and an RTL
+        # above the fence ceiling trips the fence failsafe (HOLD in the air): stay 3 m under it
+        cruise_rel = min(float(nxt.position[2] - self.home[2]), float(cfg.vehicle.max_altitude_m) - 3.0)
         await self._vcall("set_return_altitude", self.vehicle.set_return_altitude, cruise_rel)
         self.current = _Stop(nxt, self._seg_stop(nxt))
         on_ground = not s.in_air

@@ -79,6 +79,9 @@ class DetectionParams:
     """a cluster with new structure takes the masks' extent at its roof height
     (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
     roof_reach_m: float = 12.0
+    min_roof_points: int = 10
+    """triangulated new-structure points a cluster needs for the roof extent (a cluster
+    below ``min_cluster_points`` that has them is kept if its extent makes it up)"""
     refute_m: float = 2.5
     """a T1 point in a mask with a T2 point agreeing with T1 within this is not a change"""
     min_view_support: int = 2

@@ -113,7 +113,7 @@ class BuildingObjects:
     completed with it: the change volume of a raised, extended or removed building is
     the whole building."""
 
-    def __init__(self, mesh, max_objects_fraction: float = 0.2):
+    def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0):
         from scipy.spatial import cKDTree
 
         from planning.config import LABEL_ID
@@ -126,8 +126,20 @@ class BuildingObjects:
             return
         tri = mesh.vertices[mesh.faces[sel]]
         obj = mesh.face_object[sel].astype(np.int64)
-        pts = np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1)])
-        grp = np.concatenate([np.repeat(obj, 3), obj])
+        # vertices, centroids, and points over large faces (about one per spacing^2), so a
+        # coarse mesh's roof (two triangles of a box) is represented over its whole area
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        n = np.minimum(np.ceil(area / spacing_m**2).astype(np.int64), 4000)
+        n[area < 2 * spacing_m**2] = 0
+        rng = np.random.default_rng(0)
+        fi = np.repeat(np.arange(len(tri)), n)
+        r1, r2 = rng.random(len(fi)), rng.random(len(fi))
+        flip = r1 + r2 > 1
+        r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
+        t = tri[fi]
+        extra = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+        pts = np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1), extra])
+        grp = np.concatenate([np.repeat(obj, 3), obj, obj[fi]])
         key = np.concatenate([np.floor(pts / 0.5).astype(np.int64), grp[:, None]], axis=1)
         _, first = np.unique(key, axis=0, return_index=True)
         first = np.sort(first)
@@ -181,6 +193,21 @@ class BuildingObjects:
 
     def points_of(self, group: int) -> np.ndarray:
         return self.points[self.group == group]
+
+    def over_others(self, points: np.ndarray, allowed: list[int], radius_m: float = 1.5) -> np.ndarray:
+        """``(N,) bool``: points whose plan position is within ``radius_m`` of a building
+        not in ``allowed`` (over its roof or against its walls)."""
+        from scipy.spatial import cKDTree
+
+        if self.tree is None or not len(points):
+            return np.zeros(len(points), bool)
+        if getattr(self, "_xy_tree", None) is None:
+            self._xy_tree = cKDTree(self.points[:, :2])
+        d, idx = self._xy_tree.query(np.asarray(points)[:, :2], k=1, distance_upper_bound=radius_m)
+        hit = np.isfinite(d)
+        out = np.zeros(len(points), bool)
+        out[hit] = ~np.isin(self.group[idx[hit]], np.asarray(allowed, np.int64))
+        return out
 
 
 def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -371,7 +398,8 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
     votes, hits = view_consistency(P, S == 0, views, behind=S == 2)
     ok = (votes >= min(params.min_view_support, len(views))) & (hits >= 0.6 * votes) & (hits >= 1)
     P, S = P[ok], S[ok]
-    if len(P) < params.min_cluster_points:
+    min_roof = params.min_roof_points if params.roof_extent else params.min_cluster_points
+    if len(P) < min(params.min_cluster_points, min_roof):
         return []
     labels = _dbscan(P, params.cluster_eps_m, 4)
     groups, gsrc = [], []
@@ -385,10 +413,10 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
     for members in _merge_groups(groups, params.merge_distance_m):
         Q = np.concatenate([groups[i] for i in members])
         Qs = np.concatenate([gsrc[i] for i in members])
-        if len(Q) < params.min_cluster_points:
-            continue
         new = Q[Qs == 1]  # triangulated new structure
-        if params.roof_extent and len(new) >= 10:
+        if len(Q) < params.min_cluster_points and len(new) < min_roof:
+            continue
+        if params.roof_extent and len(new) >= params.min_roof_points:
             # the extent of a new roof from the masks, at its height (robust top)
             top = new[new[:, 2] >= np.percentile(new[:, 2], 75)]
             R = roof_plane_points(views, float(np.median(top[:, 2])), top[:, :2], params.roof_reach_m, stride,
@@ -397,9 +425,16 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
                 R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
                 v, h = view_consistency(R, np.zeros(len(R), bool), views)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= 0.6 * v) & (h >= 1)]
+                if len(R) and buildings is not None:
+                    # a mask spilling onto a neighbour's roof must not carry the new roof
+                    # over it: plane points over T1 buildings the change does not involve go
+                    own = buildings.touching(Q, new_structure=new) if params.complete_buildings else []
+                    R = R[~buildings.over_others(R, own)]
                 if len(R):
                     Q = np.concatenate([Q, R])
                     Qs = np.concatenate([Qs, np.ones(len(R), np.int8)])
+        if len(Q) < params.min_cluster_points:
+            continue
         gz = ground.height(Q)
         above = Q[:, 2] - gz
         # uncovered ground at ground level carries no volume; outside the old structure

@@ -124,3 +124,22 @@ def test_roof_plane_needs_enough_new_points(n):
     clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=3))
     # too few triangulated points: no roof extent is inferred from the masks alone
     assert all(c.points[:, 0].max() < 0 for c in clusters)
+
+
+def test_new_roof_does_not_spread_over_a_neighbour_the_mask_spills_onto():
+    # a new 20 x 20 x 15 m building at the origin; the masks also cover a strip of the roof
+    # of an existing 10 m building 4 m east of it (x 14..30), in every view
+    t1 = box_mesh([(22.0, 0.0, 16.0, 20.0, 10.0), (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)])
+    spill = box_corners(17.0, 0.0, 6.0, 18.0, 15.0)
+    spill[:, 2] = np.where(spill[:, 2] > 0, 15.0, 10.0)
+    # the neighbour's roof is unchanged: T2 triangulates it where T1 has it
+    views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15), spill), t2_changed=_roof_grid(-3, 9, -9, 9, 15.0),
+                   t2_same=_roof_grid(15, 29, -9, 9, 10.0, 3.0))
+    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10),
+                               buildings=BuildingObjects(t1))
+    new = [c for c in clusters if c.kind == "added"]
+    assert len(new) == 1
+    lo, hi = new[0].points.min(0), new[0].points.max(0)
+    assert lo[0] < -8 and hi[0] > 8  # the whole new roof
+    assert hi[0] < 13, "the new roof was carried over the neighbour's"
+    assert not new[0].evidence["completed"]
