@@ -1,11 +1,12 @@
 """Benchmark of prior path planning (paper Sec. 4, supplementary B) on synthetic cities.
 
 For cities of about 0.1, 0.4, 0.8 and 2 km^2 prints: samples, candidate views, chosen views,
-tour length, planning time per stage, and the ratio of chosen units (stations for the
+tour length, planning time per stage (``improvement``: the local improvement, step 6 of
+``planning.prior_path``, run with ``--improve``), and the ratio of chosen units (stations for the
 five-camera rig, views for the gimbal) to the set-cover LP lower bound on the same
 visibility matrix (min sum x_u s.t. A x >= 1 for every constrained sample -- the samples the
 removal must cover, seen by at least ``planning.min_observers`` candidate stations --,
-0 <= x <= 1; scipy.optimize.linprog, HiGHS).
+0 <= x <= 1; scipy.optimize.linprog, HiGHS, by constraint generation).
 
 Cities come from ``mission.world.synth.synth_bundle`` when it is importable, else from a
 small random box-city generator below (blocks of boxes of varied height on a ground plane,
@@ -13,7 +14,7 @@ built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
         [--spacing 3.0] [--min-observers 1] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
-        [--scene 0.8=out/scenes/city-900] [--repeat 3]
+        [--scene 0.8=out/scenes/city-900] [--repeat 3] [--improve]
 
 Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
 probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
@@ -104,7 +105,10 @@ def city_mesh(area_km2: float, seed: int, scenes: dict[float, str] | None = None
 
 def lp_bound(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[float, str]:
     """Set-cover LP lower bound on the units of ``a (N, U)`` that cover the samples ``rows``
-    (bool, default all; rows with no unit dropped)."""
+    (bool, default all; rows with no unit dropped). Solved by constraint generation: the LP
+    over a subset of the rows (the samples seen by the fewest units) is a lower bound; its
+    solution is checked against every row and the violated rows are added until none is
+    (then it is the optimum of the full LP). Much faster than one HiGHS call on ~10^5 rows."""
     from scipy import sparse
     from scipy.optimize import linprog
 
@@ -113,16 +117,23 @@ def lp_bound(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[floa
     if rows is not None and len(rows) == a.shape[0]:
         a = a[np.asarray(rows, bool)]
     a = a[np.diff(a.indptr) > 0]
-    # identical rows give identical constraints: keep one of each
-    key = np.array([hash(a.indices[a.indptr[i]:a.indptr[i + 1]].tobytes()) for i in range(a.shape[0])])
-    _, first = np.unique(key, return_index=True)
-    a = a[np.sort(first)]
     u = a.shape[1]
-    res = linprog(np.ones(u), A_ub=-a, b_ub=-np.ones(a.shape[0]), bounds=(0, 1), method="highs",
-                  options={"time_limit": time_limit, "presolve": True})
-    if res.status == 0:
-        return float(res.fun), "optimal"
-    return float("nan"), f"status {res.status}: {res.message}"
+    nnz = np.diff(a.indptr)
+    active = np.zeros(a.shape[0], bool)
+    active[np.argsort(nnz, kind="stable")[:min(2000, a.shape[0])]] = True
+    t_end = time.perf_counter() + time_limit
+    for _ in range(100):
+        sub = a[active]
+        res = linprog(np.ones(u), A_ub=-sub, b_ub=-np.ones(sub.shape[0]), bounds=(0, 1), method="highs",
+                      options={"time_limit": max(t_end - time.perf_counter(), 1.0), "presolve": True})
+        if res.status != 0:
+            return float("nan"), f"status {res.status}: {res.message}"
+        slack = a @ res.x - 1.0
+        viol = np.flatnonzero((slack < -1e-7) & ~active)
+        if not len(viol):
+            return float(res.fun), f"optimal, {int(active.sum())} of {a.shape[0]} rows generated"
+        active[viol[np.argsort(slack[viol], kind="stable")[:2000]]] = True
+    return float("nan"), "constraint generation did not converge"
 
 
 def realtime_step(mesh: Mesh, cfg, path) -> None:
@@ -181,7 +192,8 @@ def report(area, source, mesh, path, wall, label, args) -> float:
     print(f"  [{label}] samples {st['samples']} (observable {st['observable']}, covered {st['covered']}), "
           f"candidate views {path.candidates} ({st['units_candidates']} units), visible pairs {st['visible_pairs']}")
     print(f"  [{label}] chosen views {len(path.views)} ({st['units_kept']} units, {len(path.stop_positions)} stops), "
-          f"tour {path.length:.0f} m, queue pops {st['queue_pops']}")
+          f"tour {path.length:.0f} m, queue pops {st['queue_pops']}; removal kept {st.get('units_kept_removal', '?')} "
+          f"units, local improvement {st.get('swaps', 0)} swaps + {st.get('drops', 0)} drops")
     print(f"  [{label}] time " + ", ".join(f"{k} {v:.2f}s" for k, v in tm.items() if k != "total") + f" | total {wall:.2f}s")
     if not args.no_lp:
         # the removal must cover the constrained samples (seen by >= min_observers stations) only;
@@ -210,6 +222,8 @@ def main() -> None:
     ap.add_argument("--baseline", choices=["exact", "culled", "none"], default="exact")
     ap.add_argument("--scene", nargs="*", default=[], metavar="KM2=DIR",
                     help="use a scene bundle for a size, e.g. 0.8=out/scenes/city-900")
+    ap.add_argument("--improve", action="store_true",
+                    help="run the local improvement after the greedy removal (step 6 of planning.prior_path)")
     ap.add_argument("--no-realtime", action="store_true", help="skip the real-time step timing")
     ap.add_argument("--repeat", type=int, default=1, help="alternate method and baseline this many times; "
                     "report the minimum time of each (the machine is shared)")
@@ -241,7 +255,8 @@ def main() -> None:
         for rep in range(args.repeat):
             for meth in [args.method] + ([args.baseline] if args.baseline != "none" and rep < args.repeat - 1 else []):
                 t0, c0 = time.perf_counter(), time.process_time()
-                p_ = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=meth)
+                p_ = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=meth,
+                                     improve=args.improve)
                 walls[meth].append(time.perf_counter() - t0)
                 cpus[meth].append(time.process_time() - c0)
                 vis_t[meth].append(p_.timings["visibility"])
@@ -264,7 +279,8 @@ def main() -> None:
               f"{st['coverage_of_constrained'] == 1.0}; observable samples covered {st['covered']} / {st['observable']}")
         if args.baseline != "none":
             t0, c0 = time.perf_counter(), time.process_time()
-            base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline)
+            base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline,
+                                   improve=args.improve)
             walls[args.baseline].append(time.perf_counter() - t0)
             cpus[args.baseline].append(time.process_time() - c0)
             vis_t[args.baseline].append(base.timings["visibility"])

@@ -14,14 +14,29 @@ redundancy r(v) = -g(v). Repeatedly:
   (4)   otherwise remove it: |V^o_i| -= 1 for its samples, which raises f (Eq. 6) of those
         samples and hence g of every view that sees them (picked up lazily at their next pop);
   (5)   repeat until the queue is empty: every remaining view is essential for coverage.
+  (6)   local improvement (ours, after step 5; ``improve_removal``): the removal's result is
+        irreducible but not minimal (on synthetic cities 1.5x the set-cover LP bound with
+        min_observers = 5). Repeatedly try 2-for-1 swaps -- remove two kept units and add one
+        removed candidate that alone covers every constrained sample the pair leaves
+        unobserved -- then drop kept units that became redundant, until no move applies.
+        Changeability still orders the moves: pairs are tried in increasing g0(a) + g0(b)
+        (Eq. 7 over all candidates, i.e. most redundant first, as in step 1), the added unit is
+        the admissible candidate of highest g0, and redundant units are dropped lowest g0
+        first; every move is checked exactly against the current constrained coverage.
+        Off unless ``planning.local_improvement`` (or ``plan_prior_path(improve=True)``): with
+        fewer, farther-apart stations the rehearsal's two-view perception can miss a change
+        that the step-5 path finds (tests/test_rehearsal.py: 10 -> 6 prior stops on its
+        120 m scene, the added box is no longer detected), although every constrained sample
+        stays covered; see docs/planning.md.
 Samples no candidate can see (hidden courtyards, faces under overhangs) are not constrained.
 The hard constraint covers the samples that at least ``planning.min_observers`` candidate
 stations observe (default 5). This is our reading of the paper's stop 'or further removal
 would ... significantly reduce the overall changeability': a sample that only one or two
 candidate positions glimpse (through a gap between buildings, under a canopy edge) would
 each pin a station of its own; on the demo scene full coverage of every such sample keeps
-184 of 417 stations, while min_observers = 5 keeps 59 and still covers 98.3 % of the
-observable samples (98.7 % prior-weighted). ``min_observers = 1`` is the strict rule.
+184 of 417 stations, while min_observers = 5 keeps 59 after step 5 and 51 after step 6
+(of 423 candidates; tour 2955 -> 2884 m) and still covers 98.2 % of the observable samples
+(98.6 % prior-weighted). ``min_observers = 1`` is the strict rule.
 
 Rigs. 'gimbal': the unit of removal is a view and each chosen view is its own stop (the
 gimbal turns between views at one position; such stops are 0 m apart in the tour).
@@ -46,6 +61,7 @@ import numpy as np
 from scipy import sparse
 
 from planning.candidate_views import candidate_positions, views_at
+from planning.changeability import prior_changeability
 from planning.config import CameraConfig, PlanningConfig, RigConfig
 from planning.priors import face_priors
 from planning.sample import Samples, sample_mesh, sample_triangles
@@ -149,6 +165,83 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
     return RemovalResult(state != 1, cover, pops, reverts)
 
 
+def improve_removal(units: sparse.spmatrix, keep: np.ndarray, g: np.ndarray, constrained: np.ndarray | None = None,
+                    max_rounds: int = 30) -> tuple[np.ndarray, int, int]:
+    """Step (6) of the module docstring: 2-for-1 swaps and redundant-unit drops on the kept
+    units ``keep (U,) bool`` of ``units (N, U)`` (no duplicate entries), keeping every
+    ``constrained`` sample that the kept units cover covered. ``g (U,)``: the Eq. 7 importance
+    that orders the moves. Returns the new ``keep``, the number of swaps and of drops."""
+    a = units.tocsc() if sparse.issparse(units) else sparse.csc_matrix(units)
+    n, u = a.shape
+    hard = np.ones(n, bool) if constrained is None else np.asarray(constrained, bool).reshape(n)
+    # b: the binary pattern of the constrained rows (other rows simply have no entries)
+    ent = hard[a.indices]
+    ip = np.concatenate([[0], np.cumsum(ent, dtype=np.int64)])[a.indptr]
+    ix = a.indices[ent].astype(np.int64)
+    b = sparse.csc_matrix((np.ones(len(ix)), ix, ip), shape=(n, u))
+    mark = np.zeros(n, bool)
+    keep = np.asarray(keep, bool).copy()
+    g = np.asarray(g, np.float64).reshape(u)
+    c = np.bincount(b[:, np.flatnonzero(keep)].indices, minlength=n)
+    n_swaps = n_drops = 0
+    for _ in range(max_rounds):
+        moved = 0
+        kept = np.flatnonzero(keep)
+        # the samples seen by exactly one kept unit, as an (N, K) indicator of that unit
+        bk = b[:, kept]
+        kcol = np.repeat(np.arange(len(kept)), np.diff(bk.indptr))
+        one = c[bk.indices] == 1
+        if one.any():
+            own = sparse.csr_matrix((np.ones(int(one.sum())), (bk.indices[one], kcol[one])), shape=(n, len(kept)))
+            n_own = np.bincount(kcol[one], minlength=len(kept))
+            # full[x, k]: candidate x sees every sample that only kept unit k covers
+            full = (b.T @ own).tocsr()
+            full.data = (full.data == n_own[full.indices]).astype(np.float64)
+            full.eliminate_zeros()
+            full = full.tocsc()
+            pairs = (full.T @ full).tocoo()
+            m = pairs.row < pairs.col
+            order = np.argsort(g[kept[pairs.row[m]]] + g[kept[pairs.col[m]]], kind="stable")
+            for k1, k2 in zip(pairs.row[m][order], pairs.col[m][order]):
+                j1, j2 = kept[k1], kept[k2]
+                if not (keep[j1] and keep[j2]):
+                    continue
+                cand = np.intersect1d(full.indices[full.indptr[k1]:full.indptr[k1 + 1]],
+                                      full.indices[full.indptr[k2]:full.indptr[k2 + 1]], assume_unique=True)
+                cand = cand[~keep[cand]]
+                if not len(cand):
+                    continue
+                i1, i2 = ix[ip[j1]:ip[j1 + 1]], ix[ip[j2]:ip[j2 + 1]]
+                c[i1] -= 1
+                c[i2] -= 1
+                need = np.unique(np.concatenate([i1[c[i1] <= 0], i2[c[i2] <= 0]]))
+                if len(need):  # exact check: the candidate must see every sample the pair leaves
+                    mark[need] = True
+                    cand = cand[[int(mark[ix[ip[x]:ip[x + 1]]].sum()) == len(need) for x in cand]]
+                    mark[need] = False
+                if not len(cand):
+                    c[i1] += 1
+                    c[i2] += 1
+                    continue
+                j3 = cand[np.argmax(g[cand])]
+                c[ix[ip[j3]:ip[j3 + 1]]] += 1
+                keep[j1] = keep[j2] = False
+                keep[j3] = True
+                n_swaps += 1
+                moved += 1
+        kept = np.flatnonzero(keep)
+        for j in kept[np.argsort(g[kept], kind="stable")]:
+            idx = ix[ip[j]:ip[j + 1]]
+            if (c[idx] >= 2).all():
+                c[idx] -= 1
+                keep[j] = False
+                n_drops += 1
+                moved += 1
+        if not moved:
+            break
+    return keep, n_swaps, n_drops
+
+
 def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit_of_view: np.ndarray) -> np.ndarray:
     """``(N,)`` number of distinct candidate *stations* (capture positions) that observe each
     sample, whatever the unit of removal (a station for the five-camera rig, a view for the
@@ -183,10 +276,11 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
 
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
                     rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
-                    tsp_time_limit_s: float = 2.0, min_observers: int = 1) -> PriorPath:
+                    tsp_time_limit_s: float = 2.0, min_observers: int = 1, improve: bool = False) -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
-    to units), then the tour. ``vis`` of the result is left empty (``plan_prior_path`` fills it)."""
+    to units), the local improvement when ``improve`` (step 6), then the tour. ``vis``
+    of the result is left empty (``plan_prior_path`` fills it)."""
     if rig not in ("five", "gimbal"):
         raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")
     unit_of_view = np.asarray(unit_of_view, dtype=np.int64).reshape(-1)
@@ -198,8 +292,18 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
     stations_seeing = observing_stations(units, candidates.station, unit_of_view)
     constrained = stations_seeing >= max(int(min_observers), 1)
     res = greedy_removal(units, samples.prior, omega, constrained)
-    chosen = np.flatnonzero(res.keep[unit_of_view])
+    removal_kept = int(res.keep.sum())
     timings["removal"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n_swaps = n_drops = 0
+    if improve:
+        a = sparse.csc_matrix(units)
+        cover0 = np.asarray(a.sum(axis=1)).ravel()
+        g0 = np.asarray(a.T @ prior_changeability(samples.prior, cover0, omega)).ravel()  # Eq. 7
+        keep, n_swaps, n_drops = improve_removal(a, res.keep, g0, constrained)
+        res = RemovalResult(keep, np.asarray(a[:, keep].sum(axis=1)).ravel().astype(np.float64), res.pops, res.reverts)
+    chosen = np.flatnonzero(res.keep[unit_of_view])
+    timings["improvement"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     stop_unit, stop_of_view = np.unique(unit_of_view[chosen], return_inverse=True)
@@ -232,6 +336,9 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
         "mean_views_per_sample_chosen": float(cov[observable].mean()) if observable.any() else 0.0,
         "units_candidates": int(units.shape[1]),
         "units_kept": int(res.keep.sum()),
+        "units_kept_removal": removal_kept,
+        "swaps": int(n_swaps),
+        "drops": int(n_drops),
         "queue_pops": int(res.pops),
         "reverts": int(res.reverts),
     }
@@ -296,13 +403,16 @@ def default_home(mesh: Mesh, spacing: float = 4.0) -> np.ndarray:
 
 def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, rig: RigConfig,
                     home: np.ndarray | None = None, pad_limit: float | None = None,
-                    on_stage: Callable[[str], None] | None = None, visibility_method: str = "culled") -> PriorPath:
+                    on_stage: Callable[[str], None] | None = None, visibility_method: str = "culled",
+                    improve: bool | None = None) -> PriorPath:
     """All stages from a T1 mesh: priors, samples, candidate views, visibility, removal, tour.
 
     ``on_stage(name)`` is called as each stage starts (progress display). ``visibility_method``
     (``planning.visibility.METHODS``): 'culled' (default) and 'exact' give the same matrix
     ('culled' with tighter footprints and a direction table for the frustum test), 'fast' adds
-    probe-station occlusion (about 99.8 % identical entries, see docs/planning.md)."""
+    probe-station occlusion (about 99.8 % identical entries, see docs/planning.md). ``improve``:
+    run the local improvement (step 6); None reads ``planning.local_improvement`` (off when the
+    config has no such key: see the module docstring for why it is not yet the default)."""
     timings: dict[str, float] = {}
 
     def stage(name: str) -> float:
@@ -353,7 +463,8 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
         home = default_home(mesh)
     stage("removal")
     path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
-                           planning.omega, planning.tsp_time_limit_s, planning.min_observers)
+                           planning.omega, planning.tsp_time_limit_s, planning.min_observers,
+                           bool(getattr(planning, "local_improvement", False)) if improve is None else bool(improve))
     timings.update(path.timings)
     t = time.perf_counter()
     index = path.candidate_index

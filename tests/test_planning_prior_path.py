@@ -126,14 +126,16 @@ def test_min_observers_relaxes_only_fragile_samples(tmp_path, rig):
     cfg.rig.kind = rig
     cfg.planning.sample_spacing_m = 4.0
     cfg.planning.min_observers = 1
-    strict = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
+    strict = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig, improve=True)
     cfg.planning.min_observers = 5
-    loose = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
+    loose = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig, improve=True)
     assert strict.stats["coverage_of_observable"] == 1.0
     assert loose.stats["coverage_of_constrained"] == 1.0
     assert loose.stats["constrained"] <= loose.stats["observable"]
     assert len(loose.stop_positions) <= len(strict.stop_positions)
     assert loose.stats["coverage_of_observable"] >= 0.9
+    for p in (strict, loose):  # the local improvement (step 6) never adds units
+        assert p.stats["units_kept"] <= p.stats["units_kept_removal"]
 
 
 def test_observing_stations_counts_distinct_stations():
@@ -152,3 +154,48 @@ def test_observing_stations_counts_distinct_stations():
     dup = sparse.csc_matrix((np.ones(5), np.array([0, 0, 1, 2, 0]), np.array([0, 2, 4, 5])), shape=(3, 3))
     assert dup.nnz == 5
     assert list(observing_stations(dup, np.arange(3), np.arange(3))) == [2, 1, 1]
+
+
+def test_improve_removal_swaps_two_units_for_one_and_keeps_coverage():
+    from planning.prior_path import improve_removal
+
+    # kept A {0,1,4}, B {2,3}; removed C {0,1,2,3,4}, D {0,1,2,3}: one 2-for-1 swap -> C
+    a = np.zeros((6, 4), bool)
+    a[[0, 1, 4], 0] = a[[2, 3], 1] = a[[0, 1, 2, 3, 4], 2] = a[[0, 1, 2, 3], 3] = True
+    keep, swaps, drops = improve_removal(sparse.csc_matrix(a), np.array([1, 1, 0, 0], bool), np.zeros(4))
+    assert keep.tolist() == [False, False, True, False] and (swaps, drops) == (1, 0)
+    # sample 4 only in A: D alone would lose it, so with C absent no swap applies
+    keep, swaps, _ = improve_removal(sparse.csc_matrix(a[:, [0, 1, 3]]), np.array([1, 1, 0], bool), np.zeros(3))
+    assert keep.tolist() == [True, True, False] and swaps == 0
+    # ... unless sample 4 is not constrained
+    hard = np.array([1, 1, 1, 1, 0, 1], bool)
+    keep, swaps, _ = improve_removal(sparse.csc_matrix(a[:, [0, 1, 3]]), np.array([1, 1, 0], bool), np.zeros(3), hard)
+    assert keep.tolist() == [False, False, True] and swaps == 1
+    # changeability picks among admissible candidates: the higher g of C and D wins
+    keep, _, _ = improve_removal(sparse.csc_matrix(a), np.array([1, 1, 0, 0], bool), np.array([0, 0, 1.0, 2.0]), hard)
+    assert keep.tolist() == [False, False, False, True]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_improve_removal_on_random_covers_keeps_constrained_samples(seed):
+    """Random count matrices (a five-camera station stores how many of its views see a sample):
+    the improved set never uncovers a constrained sample, is no larger than the removal's and
+    is irreducible (every kept unit is the only kept observer of some constrained sample)."""
+    from planning.changeability import prior_changeability
+    from planning.prior_path import improve_removal
+
+    rng = np.random.default_rng(seed)
+    n, u = 600, 120
+    dense = (rng.random((n, u)) < 0.04) * rng.integers(1, 6, (n, u))
+    a = sparse.csc_matrix(dense)
+    q = rng.uniform(0.01, 0.08, n)
+    hard = (dense > 0).sum(axis=1) >= 2
+    res = greedy_removal(a, q, 3.0, hard)
+    g = np.asarray(a.T @ prior_changeability(q, np.asarray(a.sum(axis=1)).ravel())).ravel()
+    keep, swaps, drops = improve_removal(a, res.keep, g, hard)
+    cover = (dense[:, keep] > 0).sum(axis=1)
+    assert (cover[hard] > 0).all()
+    assert keep.sum() == res.keep.sum() - swaps - drops and swaps + drops > 0
+    for j in np.flatnonzero(keep):
+        seen = hard & (dense[:, j] > 0)
+        assert (cover[seen] == 1).any()
