@@ -1019,7 +1019,9 @@ class MissionController:
     def _targets(self):
         t = self.tracker
         targets = t.done + ([t.current] if t.current is not None else []) + t.queue
-        return [x for x in targets if x.volume >= self.cfg.perception.min_change_volume_m3]
+        from perception.track import final_targets
+
+        return final_targets(targets, self.cfg.perception.min_change_volume_m3)
 
     def _write_hulls(self):
         targets = self._targets()

@@ -312,8 +312,9 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
 
     # ---------------------------------------------------------------- results
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
-    min_vol = cfg.perception.min_change_volume_m3
-    targets = [t for t in targets if t.volume >= min_vol]
+    from perception.track import final_targets
+
+    targets = final_targets(targets, cfg.perception.min_change_volume_m3)
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[{"kind": t.kind, "target_id": int(t.id)} for t in targets])
     track = vehicle.track_array

@@ -152,12 +152,13 @@ class BuildingObjects:
         self.tree = cKDTree(self.points)
 
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
-                 new_structure: np.ndarray | None = None, min_coverage: float = 0.1) -> list[int]:
+                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
         that the change involves as a whole: either new structure (``new_structure``,
         T2 points above T1: an extension or a raise) touches it with 5 points, or the
-        cluster covers at least ``min_coverage`` of the object's roof (its points within
-        1.5 m of its top, within ``contact_m``): a removed or raised building's old roof
+        cluster's points at roof height cover at least ``min_coverage`` of the object's
+        roof (its points within 1.5 m of its top, within ``contact_m``): a removed or
+        raised building's old roof
         is inside every view's mask, while a mask that spills from a change onto a
         neighbour's facade touches the neighbour without reaching its roof (measured on
         the demo scene: the facade beside a removed building)."""
@@ -176,16 +177,19 @@ class BuildingObjects:
             dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
             gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
             new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
-        ctree = None
         for a, c in zip(g, n):
             if c < max(5, min_fraction * len(cluster)):
                 continue
             if int(a) not in new_hit:
-                if ctree is None:
-                    ctree = cKDTree(cluster)
                 pts = self.points_of(int(a))
-                pts = pts[pts[:, 2] >= pts[:, 2].max() - 1.5]  # its roof
-                dd, _ = ctree.query(pts, k=1, distance_upper_bound=contact_m)
+                top = pts[:, 2].max()
+                pts = pts[pts[:, 2] >= top - 1.5]  # its roof
+                # ... covered by cluster points at roof height: a facade reaching up to the
+                # roof touches only a band along its edge
+                at_roof = cluster[(cluster[:, 2] >= top - 1.5) & (cluster[:, 2] <= top + 1.5)]
+                if len(at_roof) < 5:
+                    continue
+                dd, _ = cKDTree(at_roof).query(pts, k=1, distance_upper_bound=contact_m)
                 if np.isfinite(dd).mean() < min_coverage:
                     continue
             out.append(int(a))

@@ -116,6 +116,35 @@ def hull_iou(a: np.ndarray, b: np.ndarray, max_cells: int = 120_000) -> float:
     return float(np.count_nonzero(ia & ib) / union) if union else 0.0
 
 
+def containment(a: np.ndarray, b: np.ndarray, max_cells: int = 60_000) -> float:
+    """Share of the convex hull of ``a (N, 3)`` inside the convex hull of ``b (M, 3)``
+    (voxel grid over ``a``'s bounding box)."""
+    if np.any(a.max(0) < b.min(0)) or np.any(b.max(0) < a.min(0)):
+        return 0.0
+    lo, hi = a.min(0), a.max(0)
+    ext = np.maximum(hi - lo, 1e-3)
+    step = max((np.prod(ext) / max_cells) ** (1 / 3), 0.05)
+    axes = [np.arange(lo[i] + step / 2, hi[i], step) for i in range(3)]
+    axes = [ax if len(ax) else np.array([lo[i] + ext[i] / 2]) for i, ax in enumerate(axes)]
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    ia = _inside(g, a)
+    n = np.count_nonzero(ia)
+    return float(np.count_nonzero(ia & _inside(g, b)) / n) if n else 0.0
+
+
+def final_targets(targets: list[Target], min_volume_m3: float, contained: float = 0.5) -> list[Target]:
+    """The change areas a flight reports (the result folder's hulls): those of at least
+    ``min_volume_m3``, without one that lies mostly (``contained``) inside a larger one
+    (a second track of the same change, started before the first was explored). Order kept."""
+    keep = [t for t in targets if t.volume >= min_volume_m3]
+    by_size = sorted(keep, key=lambda t: -t.volume)
+    drop: set[int] = set()
+    for i, t in enumerate(by_size):
+        if any(id(b) not in drop and containment(t.points, b.points) >= contained for b in by_size[:i]):
+            drop.add(id(t))
+    return [t for t in keep if id(t) not in drop]
+
+
 def min_gap(a: np.ndarray, b: np.ndarray) -> float:
     """Smallest distance between two point sets."""
     from scipy.spatial import cKDTree

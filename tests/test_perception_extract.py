@@ -90,9 +90,9 @@ def test_t2_points_on_the_t1_surface_refute_a_removal():
 
 
 def test_completion_needs_the_roof_not_a_facade():
-    # A is removed; the masks spill onto the facade of B, 6 m east of it, up to 8 m of its 18 m
+    # A is removed; the masks spill onto the facade of B, 6 m east of it, up to its roof
     t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (22.0, 0.0, 10.0, 24.0, 18.0), (-60.0, 60.0, 10.0, 10.0, 9.0)])
-    spill = box_corners(16.6, 0.0, 0.8, 20.0, 8.0)
+    spill = box_corners(16.6, 0.0, 0.8, 20.0, 18.0)
     views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15), spill))
     buildings = BuildingObjects(t1)
     clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10), buildings=buildings)

@@ -106,3 +106,21 @@ def test_an_explored_area_is_refined_by_a_larger_view_but_never_reopened_or_grow
     beside.volume = 19 * 20 * 10
     tr.update([beside], np.zeros(3))
     assert tr.done[0].points[:, 0].max() < 21 and tr.current is None and not tr.queue
+
+
+def test_final_targets_drop_small_and_contained_duplicates():
+    from perception.track import Target, containment, convex_hull, final_targets
+
+    def target(lo, hi, seed):
+        pts = box_points(lo, hi, seed=seed)
+        V, F, vol = convex_hull(pts)
+        return Target(pts, V, F, "added", seed, vol)
+
+    big = target([0, 0, 0], [20, 20, 15], 1)
+    inside = target([2, 2, 0], [10, 12, 10], 2)      # a second track of the same building
+    beside = target([25, 0, 0], [40, 20, 10], 3)     # another change next to it
+    straddle = target([15, 0, 0], [30, 20, 5], 4)    # a third inside big, a third inside beside
+    tiny = target([100, 0, 0], [103, 3, 3], 5)
+    assert containment(inside.points, big.points) > 0.95 and containment(big.points, inside.points) < 0.3
+    kept = final_targets([inside, big, beside, straddle, tiny], min_volume_m3=100.0)
+    assert [t.id for t in kept] == [1, 3, 4]  # order kept; the contained and the tiny one go
