@@ -18,9 +18,9 @@ Revisit therefore first *associates*, then applies the paper's rule:
   the latest, refined views replaces the older one: the paper's text).
 - Not associated: the cluster is a different change area and goes to the queue (merged
   by the same rule into a queued area it is associated with). A cluster associated with
-  an area already explored (``done``) may refine that area's hull (the replace branch,
-  by a hull no smaller: later, better placed views see more of it) but does not re-open
-  it, so the drone does not return to it.
+  an area already explored (``done``) may replace that area's hull by a larger one that
+  overlaps it (IoU >= phi) or contains most of it (later, better placed views see more of
+  it) but does not re-open it, so the drone does not return to it.
 - Confirmation (not in the paper): a new area enters the queue as *tentative* and is
   confirmed once ``min_updates`` frames have seen it (the extraction over the latest 8
   views drops a one-frame artefact on the next frame); a tentative area not seen again
@@ -262,17 +262,25 @@ class TargetTracker:
         return self._current
 
     def _refine_done(self, c: ChangeCluster, touched: set[int]) -> bool:
-        """A cluster associated with an explored area refines that area's hull by the
-        paper's replace branch (IoU >= phi; later, better placed views see more of it) when
-        the new hull is no smaller, and never re-opens it for exploration. True when the cluster belonged to an explored area."""
+        """A cluster associated with an explored area replaces that area's hull when it is
+        larger and either overlaps it by IoU >= phi (the paper's replace branch) or contains
+        most of it (later, better placed views see more of it); it never re-opens the area
+        for exploration. True when the cluster belonged to an explored area."""
         for k, d in enumerate(self._done):
             assoc, iou = self._associated(d, c.points)
             if assoc:
                 # only the replace branch, and only by a hull no smaller: a cluster from
                 # views passing by covers less of the area than its exploration did, and a
                 # union with whatever lies next to it would grow it with its neighbours
-                if d.id not in touched and iou >= self.phi and c.volume >= d.volume:
-                    self._done[k] = self._apply_rule(d, c, iou)
+                # a fuller view that contains most of the explored hull replaces it too (the
+                # first, partial track of a change; the rule's union branch would also take in
+                # whatever lies beside it)
+                fuller = c.volume > d.volume and (iou >= self.phi or containment(d.points, c.points) >= 0.5)
+                if d.id not in touched and fuller:
+                    new = self._make(c.points, c.kind, d.id)
+                    new.history = d.history + [f"refine iou={iou:.2f}"]
+                    new.updates = d.updates + 1
+                    self._done[k] = new
                     touched.add(d.id)
                 return True
         return False

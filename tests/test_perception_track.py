@@ -97,7 +97,7 @@ def test_an_explored_area_is_refined_by_a_larger_view_but_never_reopened_or_grow
     whole = ChangeCluster(box_points([0, 0, 0], [20, 20, 15], seed=4), "added")
     whole.volume = 20 * 20 * 15
     assert tr.update([whole], np.zeros(3)) is None and not tr.queue
-    assert tr.done[0].points[:, 0].max() > 19 and "replace" in tr.done[0].history[-1]
+    assert tr.done[0].points[:, 0].max() > 19 and "refine" in tr.done[0].history[-1]
     # a smaller partial view does not shrink it
     tr.update([part], np.zeros(3))
     assert tr.done[0].points[:, 0].max() > 19
@@ -124,3 +124,16 @@ def test_final_targets_drop_small_and_contained_duplicates():
     assert containment(inside.points, big.points) > 0.95 and containment(big.points, inside.points) < 0.3
     kept = final_targets([inside, big, beside, straddle, tiny], min_volume_m3=100.0)
     assert [t.id for t in kept] == [1, 3, 4]  # order kept; the contained and the tiny one go
+
+
+def test_an_explored_partial_track_is_replaced_by_a_view_that_contains_it():
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    corner = ChangeCluster(box_points([0, 0, 0], [5, 5, 8]), "added")   # a first glimpse
+    corner.volume = 200.0
+    tr.update([corner], np.zeros(3))
+    tr.finish_current()
+    whole = ChangeCluster(box_points([0, 0, 0], [25, 30, 14], seed=3), "added")  # IoU ~0.02
+    whole.volume = 25 * 30 * 14
+    tr.update([whole], np.zeros(3))
+    assert tr.done[0].points[:, 0].max() > 24 and "refine" in tr.done[0].history[-1]
+    assert tr.current is None and not tr.queue
