@@ -10,6 +10,7 @@ The demo scene: tests/test_fly_demo_e2e.py."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -341,6 +342,21 @@ class _Terminal:
         os.close(self.master)
 
 
+@contextlib.contextmanager
+def _fly_at_terminal(scene: Path, cfg_file: Path, out: Path, yes: bool = True):
+    """``revisit fly`` with a pty as its terminal: yields ``(terminal, process)``; the
+    process is killed if still running and the terminal closed on the way out."""
+    term = _Terminal()
+    proc = _spawn_fly(scene, cfg_file, out, stdin=term.slave, stdout=term.slave, stderr=term.slave, yes=yes)
+    term.spawned()
+    try:
+        yield term, proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        term.close()
+
+
 async def _wait_exit(proc, timeout: float = 120.0) -> int:
     await when(lambda: proc.poll() is not None, timeout)
     return proc.returncode
@@ -352,20 +368,12 @@ async def test_take_off_is_confirmed_at_the_terminal_and_a_no_flies_nothing(tiny
     scene, cfg_path = tiny
     out = tmp_path / "declined"
     async with harness(scene, cfg_path) as h:
-        term = _Terminal()
-        proc = _spawn_fly(scene, h.write_config(tmp_path / "flight.yaml"), out, stdin=term.slave, stdout=term.slave,
-                          stderr=term.slave, yes=False)
-        term.spawned()
-        try:
+        with _fly_at_terminal(scene, h.write_config(tmp_path / "flight.yaml"), out, yes=False) as (term, proc):
             await when(lambda: term.count(b"Take off and fly this mission? [y/N]") == 1 or proc.poll() is not None, 120)
             assert proc.poll() is None, term.text[-2000:]
             assert "feasibility" in term.text.lower() or (out / "feasibility.txt").is_file()
             term.type("n\n")
             assert await _wait_exit(proc) == 2, term.text[-2000:]
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            term.close()
         assert "take-off declined" in term.text
         st = h.sim.state()
         assert not st.armed and st.landed and st.mission_count == 0 and accepted_missions(h.sim) == 0
@@ -379,12 +387,8 @@ async def test_ctrl_c_at_a_terminal_pauses_asks_then_continues_or_aborts(tiny, t
     scene, cfg_path = tiny
     out = tmp_path / "ctrl_c"
     async with harness(scene, cfg_path) as h:
-        term = _Terminal()
-        proc = _spawn_fly(scene, h.write_config(tmp_path / "flight.yaml"), out, stdin=term.slave, stdout=term.slave,
-                          stderr=term.slave)
-        term.spawned()
-        asked = lambda: term.count(b"[c]ontinue or [a]bort")   # noqa: E731
-        try:
+        with _fly_at_terminal(scene, h.write_config(tmp_path / "flight.yaml"), out) as (term, proc):
+            asked = lambda: term.count(b"[c]ontinue or [a]bort")   # noqa: E731
             await when(lambda: count_kind(out, "view") >= 1 or proc.poll() is not None, 120)
             assert proc.poll() is None, term.text[-2000:]
             proc.send_signal(signal.SIGINT)
@@ -401,10 +405,6 @@ async def test_ctrl_c_at_a_terminal_pauses_asks_then_continues_or_aborts(tiny, t
             await when(lambda: asked() == 2, 30)
             term.type("a\n")
             assert await _wait_exit(proc) == 0, term.text[-2000:]
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-            term.close()
         check_result_folder(out, h.sim)
     cmds = [(r["command"], r["source"]) for r in records(out, "command")]
     assert cmds == [("pause", "ctrl-c"), ("resume", "ctrl-c"), ("pause", "ctrl-c"), ("abort", "ctrl-c")]
