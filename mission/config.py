@@ -74,7 +74,7 @@ class PerceptionConfig(StrictModel):
     """Change detection and 3D change extraction (paper Sec. 5)."""
 
     matcher: Literal["sift", "orb", "loftr", "disk_lightglue"] = Field("sift", description="local feature back end")
-    weights_path: str | None = Field(None, description="local weights file for a learned matcher")
+    weights_path: str | None = Field(None, description="local weights of a learned matcher: a file (or, for disk_lightglue, a directory holding the official files)")
     device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of a learned matcher")
     recent_views: int = Field(8, ge=2, description="Sec. 5: views used for 3D change extraction")
     detect_scale: float = Field(0.5, gt=0.05, le=1.0, description="image scale for feature detection")

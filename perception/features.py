@@ -1,12 +1,14 @@
 """Local features and matching: the matcher behind both change cues (paper Sec. 5,
 'image feature matching'; the paper used GIM/DKM, Revisit SIFT on the CPU).
 
-``FeatureMatcher`` is the interface: ``detect(rgb) -> Features`` and
-``match(a, b) -> (M, 2)`` index pairs into ``a`` and ``b``. ``SiftMatcher`` detects at a
-reduced scale (``detect_scale``) with a low contrast threshold, matches with FLANN and
-Lowe's ratio test, mutual-nearest filtered. Keypoints are always returned in full-image
-pixel coordinates. A learned matcher (``perception.learned``) implements the same
-interface.
+``FeatureMatcher`` is the interface: ``detect(rgb) -> Features``, ``match(a, b) ->
+(M, 2)`` index pairs into ``a`` and ``b``, and ``match_points(a, b) -> (pts_a, pts_b)``,
+the matched positions ``(M, 2)`` each (for SIFT/ORB the keypoints of ``match``; a
+detector-free matcher such as LoFTR returns its own refined points). ``SiftMatcher``
+detects at a reduced scale (``detect_scale``) with a low contrast threshold, matches with
+FLANN and Lowe's ratio test, mutual-nearest filtered. Keypoints are always returned in
+full-image pixel coordinates. The learned back ends (``perception.learned``: DISK +
+LightGlue, LoFTR; kornia, local weights) implement the same interface.
 """
 
 from __future__ import annotations
@@ -21,20 +23,34 @@ import numpy as np
 @dataclass
 class Features:
     """``keypoints (N, 2) float64`` full-resolution pixels (x, y); ``descriptors (N, D)
-    float32``; ``image_shape (H, W)`` of the full image."""
+    float32``; ``image_shape (H, W)`` of the full image; ``extra``: what a back end keeps
+    besides (LoFTR: the detection-scale grey image), ``None`` for SIFT/ORB."""
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     image_shape: tuple[int, int]
+    extra: dict | None = None
 
     def __len__(self) -> int:
         return int(len(self.keypoints))
+
+    def subset(self, sel: np.ndarray) -> "Features":
+        """The keypoints (and descriptors) selected by ``sel`` (bool mask or indices); the
+        rest (image shape, ``extra``) is kept."""
+        return Features(self.keypoints[sel], self.descriptors[sel], self.image_shape, self.extra)
 
 
 class FeatureMatcher(Protocol):
     def detect(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> Features: ...
 
     def match(self, a: Features, b: Features) -> np.ndarray: ...
+
+    def match_points(self, a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def matched_points(m: np.ndarray, a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints of index pairs ``m (M, 2)``: ``(a.keypoints[m[:, 0]], b.keypoints[m[:, 1]])``."""
+    return a.keypoints[m[:, 0]], b.keypoints[m[:, 1]]
 
 
 def to_gray(rgb: np.ndarray, scale: float) -> np.ndarray:
@@ -73,6 +89,9 @@ class SiftMatcher:
     def match(self, a: Features, b: Features) -> np.ndarray:
         return ratio_match(a.descriptors, b.descriptors, self.ratio, self.flann)
 
+    def match_points(self, a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]:
+        return matched_points(self.match(a, b), a, b)
+
 
 def _detect_scaled(detector, rgb: np.ndarray, mask: np.ndarray | None, scale: float, empty: np.ndarray,
                    dtype) -> Features:
@@ -105,6 +124,9 @@ class OrbMatcher:
 
     def match(self, a: Features, b: Features) -> np.ndarray:
         return ratio_match(a.descriptors, b.descriptors, self.ratio, self.bf)
+
+    def match_points(self, a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]:
+        return matched_points(self.match(a, b), a, b)
 
 
 def ratio_match(da: np.ndarray, db: np.ndarray, ratio: float, flann=None) -> np.ndarray:
@@ -145,7 +167,7 @@ def make_matcher(params) -> FeatureMatcher:
     if params.matcher == "orb":
         return OrbMatcher(params.detect_scale, params.max_features, params.ratio)
     if params.matcher in ("loftr", "disk_lightglue"):
-        from perception.learned import LearnedMatcher
+        from perception.learned import make_learned_matcher
 
-        return LearnedMatcher(params.weights_path, params.device, params.detect_scale)
+        return make_learned_matcher(params)
     raise ValueError(f"unknown matcher {params.matcher!r}; expected 'sift', 'orb', 'loftr' or 'disk_lightglue'")
