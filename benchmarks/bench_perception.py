@@ -1,13 +1,17 @@
 """Benchmark of perception (paper Sec. 5) on rehearsal cities with the realism profile.
 
 For every ground-truth change of a synthetic city, fly a small grid of views around it
-(120 m above the ground, nadir, 20 m apart), capture with ``mission.world.realism``
+(120 m above the ground, nadir, 20 m apart; one unscored capture a grid step before the
+grid plays the previous stop of a flight, ``--no-lead-in`` starts cold), capture with ``mission.world.realism``
 (default profile: another sun, blur, noise, JPEG, reported pose off by ~1 m / 0.5 deg),
 run ``ChangePerception`` + ``TargetTracker`` and measure
 
 - per-frame mask precision / recall / F1 against ground truth: pixels whose label or
-  depth (> 1.5 m) differs between T1 and T2 renders at the true pose; water, sky,
-  vehicles and boats are 'don't care' (at the detection scale);
+  depth (> 1.5 m) differs between T1 and T2 renders at the true pose, on a ray through a
+  ground-truth change volume (the perception notes' definition); water, sky, vehicles
+  and boats are 'don't care' (at the detection scale). The same figures against the raw
+  difference (every pixel whose label or depth differs: T1's 0.3 m reconstruction jitter
+  at every building edge, tree growth, T2-only roof details) are printed as 'raw GT';
 - per-change hull volume IoU of the best-matching target against the ground-truth hull;
 - time per frame split into render, matching, geometry, extraction (detection +
   extraction; the simulated capture itself is not counted).
@@ -43,14 +47,37 @@ from planning.scene import load_bundle  # noqa: E402
 from planning.view import rotation_from_heading_tilt  # noqa: E402
 
 
-def ground_truth_mask(r1, r2, pos, rot, camera, scale):
+def change_volume_scene(changes):
+    """open3d ray-casting scene of the ground-truth change volumes (closed hull meshes)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    for ch in changes:
+        scene.add_triangles(o3d.core.Tensor(np.asarray(ch.vertices, np.float32)),
+                            o3d.core.Tensor(np.asarray(ch.faces, np.uint32)))
+    return scene
+
+
+def ground_truth_mask(r1, r2, pos, rot, camera, scale, volumes=None):
+    """``(gt, raw, dont)``: ``raw`` = pixels whose label or depth (> 1.5 m) differs between
+    the T1 and T2 renders at the true pose; ``gt`` = those of them on a ray through a
+    ground-truth change volume (the perception notes' definition: the 0.3 m reconstruction
+    jitter of T1 at every building edge, tree growth and T2-only roof details are not
+    changes); ``dont`` = water, sky, vehicles, boats."""
     a = r1.render(camera, pos, rot, scale=scale, with_rgb=False)
     b = r2.render(camera, pos, rot, scale=scale, with_rgb=False)
     da = np.where(np.isfinite(a.depth), a.depth, 1e5)
     db = np.where(np.isfinite(b.depth), b.depth, 1e5)
-    gt = (np.abs(da - db) > 1.5) | (a.label != b.label)
+    raw = (np.abs(da - db) > 1.5) | (a.label != b.label)
     dont = dont_care_mask(a.label) | dont_care_mask(b.label)
-    return gt & ~dont, dont
+    gt = raw
+    if volumes is not None:
+        import open3d as o3d
+
+        _, rays = r1.rays(camera, pos, rot, scale=scale)
+        hit = volumes.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))["t_hit"].numpy().reshape(rays.shape[:2])
+        gt = raw & np.isfinite(hit)
+    return gt & ~dont, raw & ~dont, dont
 
 
 def views_around(centre: np.ndarray, ground_z: float, height: float, spacing: float, tilt: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -71,7 +98,7 @@ def views_around(centre: np.ndarray, ground_z: float, height: float, spacing: fl
 
 
 def run_city(bundle_dir: Path, camera: CameraConfig, profile: str, height: float, spacing: float, tilt: float,
-             console: Console, params=None) -> dict:
+             console: Console, params=None, lead_in: bool = True) -> dict:
     bundle = load_bundle(bundle_dir)
     sim = SimulationConfig(realism_profile=profile)
     cam_sim = SimulatedCamera(bundle.t2, camera, get_profile(profile), sim)
@@ -81,25 +108,36 @@ def run_city(bundle_dir: Path, camera: CameraConfig, profile: str, height: float
     r1 = cp.renderer
     r2 = Renderer(bundle.t2, "none")
     scale = cp.scale
+    volumes = change_volume_scene(bundle.changes)
     frames, changes = [], []
     for ch in bundle.changes:
         centre = ch.vertices.mean(axis=0)
         gz = float(cp.ground.height(centre[None])[0])
         tracker = TargetTracker(phi=0.3)
-        for pos, rot in views_around(centre, gz, height, spacing, tilt):
+        views = views_around(centre, gz, height, spacing, tilt)
+        if lead_in:  # the capture before the grid, as in a flight (scored: no)
+            p0, r0 = views[0]
+            views = [(p0 + (p0 - views[1][0]), r0, False)] + [(p, r, True) for p, r in views]
+        else:
+            views = [(p, r, True) for p, r in views]
+        for pos, rot, scored in views:
             cap = cam_sim.capture(pos, rot)
             res = cp.process(FrameInput(cap.index, cap.rgb, cap.reported_position, cap.reported_rotation, cap.timestamp))
             tracker.update(res.clusters, pos)
-            gt, dont = ground_truth_mask(r1, r2, pos, rot, camera, scale)
+            if not scored:
+                continue
+            gt, raw, dont = ground_truth_mask(r1, r2, pos, rot, camera, scale, volumes)
             import cv2
 
             pred = cv2.resize(res.diff_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
             geo = cv2.resize(res.geometry_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
             app = cv2.resize(res.appearance_mask.astype(np.uint8), gt.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
-            rec = {"gt": int(gt.sum()), "area": gt.size}
+            rec = {"gt": int(gt.sum()), "raw_gt": int(raw.sum()), "area": gt.size,
+                   "what": bundle.manifest["changes"][len(changes)].get("what", ch.kind)}
             for name, m in (("fused", pred), ("geometry", geo), ("appearance", app)):
                 m = m & ~dont
                 rec[name] = (int((m & gt).sum()), int(m.sum()))
+                rec["raw_" + name] = (int((m & raw).sum()), int(m.sum()))
             rec["timings"] = res.timings
             rec["pos_err"] = float(np.linalg.norm(res.refined_position - pos))
             rec["rep_err"] = float(np.linalg.norm(cap.reported_position - pos))
@@ -136,6 +174,9 @@ def main() -> None:
     ap.add_argument("--altitude", type=float, default=120.0)
     ap.add_argument("--spacing", type=float, default=20.0)
     ap.add_argument("--tilt", type=float, default=0.0, help="add four oblique views at this tilt (0 = none)")
+    ap.add_argument("--no-lead-in", action="store_true",
+                    help="start each change's grid cold (its first capture has no earlier partner); by default one "
+                         "unscored capture a grid step before it precedes it, as the previous stop does in a flight")
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                     help="override perception.config.DetectionParams fields, e.g. ncc_threshold=0.5")
@@ -163,24 +204,33 @@ def main() -> None:
             console.print(f"generating {d} ...")
             synth_bundle(d, size=args.size, n_changes=args.changes, seed=seed, quiet=True)
         console.print(f"[bold]{d.name}[/] profile {args.profile}, {args.width}x{args.height}")
-        out = run_city(d, camera, args.profile, args.altitude, args.spacing, args.tilt, console, params)
+        out = run_city(d, camera, args.profile, args.altitude, args.spacing, args.tilt, console, params,
+                       lead_in=not args.no_lead_in)
         all_frames += out["frames"]
         all_changes += out["changes"]
 
-    t = Table(title="per-frame masks (frames with ground-truth change; 'aligned': frames with an overlapping earlier capture)")
-    for c in ("cue", "precision", "recall", "F1 mean", "F1 mean (aligned)", "F1 pooled"):
+    t = Table(title="per-frame masks (frames with ground-truth change; 'aligned': frames with an overlapping earlier "
+                    "capture). GT: label/depth differs on a ray through a change volume; 'raw GT': label/depth differs")
+    for c in ("cue", "ground truth", "precision", "recall", "F1 mean", "F1 mean (aligned)", "F1 pooled"):
         t.add_column(c)
-    with_gt = [f for f in all_frames if f["gt"] > 0.002 * f["area"]]
-    for cue in ("fused", "geometry", "appearance"):
-        f1s = [prf(f[cue][0], f[cue][1], f["gt"])[2] for f in with_gt]
-        f1a = [prf(f[cue][0], f[cue][1], f["gt"])[2] for f in with_gt if f["aligned"]]
-        tp = sum(f[cue][0] for f in all_frames)
-        pr = sum(f[cue][1] for f in all_frames)
-        g = sum(f["gt"] for f in all_frames)
-        p, r, f1 = prf(tp, pr, g)
-        t.add_row(cue, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-",
-                  f"{np.mean(f1a):.2f}" if f1a else "-", f"{f1:.2f}")
+    for gt_name, pre in (("GT", ""), ("raw GT", "raw_")):
+        gk = pre + "gt"
+        with_gt = [f for f in all_frames if f[gk] > 0.002 * f["area"]]
+        for cue in ("fused", "geometry", "appearance"):
+            ck = pre + cue
+            f1s = [prf(f[ck][0], f[ck][1], f[gk])[2] for f in with_gt]
+            f1a = [prf(f[ck][0], f[ck][1], f[gk])[2] for f in with_gt if f["aligned"]]
+            tp = sum(f[ck][0] for f in all_frames)
+            pr = sum(f[ck][1] for f in all_frames)
+            g = sum(f[gk] for f in all_frames)
+            p, r, f1 = prf(tp, pr, g)
+            t.add_row(cue, gt_name, f"{p:.2f}", f"{r:.2f}", f"{np.mean(f1s):.2f}" if f1s else "-",
+                      f"{np.mean(f1a):.2f}" if f1a else "-", f"{f1:.2f}")
     console.print(t)
+    whats = sorted({f["what"] for f in all_frames})
+    console.print("fused mask F1 mean by change (GT): " + ", ".join(
+        f"{w} {np.mean([prf(*f['fused'], f['gt'])[2] for f in all_frames if f['what'] == w and f['gt'] > 0.002 * f['area']] or [0]):.2f}"
+        for w in whats))
     t = Table(title="per-change hull volume IoU")
     for c in ("change", "kind", "what", "IoU", "target kind", "targets", "false", "GT m3", "hull m3"):
         t.add_column(c)

@@ -66,8 +66,10 @@ class DetectionParams:
     min_change_volume_m3: float = 150.0
     merge_distance_m: float = 2.0
     cluster_silhouettes: bool = False
-    """the fused diff mask also holds the image silhouettes of the extracted 3D clusters
-    (measured: recall +0.08, precision -0.18, F1 unchanged; off by default)"""
+    """the fused diff mask also holds the image silhouettes of the extracted 3D clusters,
+    less the pixels the dense check verified (bench_perception, seeds 7 / 11, before the
+    lead-in capture: F1 0.66 -> 0.69 / 0.64 -> 0.64, recall up, precision down; off by
+    default; the silhouettes never feed extraction)"""
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
     voxel_m: float = 1.0

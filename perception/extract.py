@@ -321,12 +321,14 @@ def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.
 
 
 def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarray, reach_m: float,
-                      stride: int = 2, clearance_m: float = 2.5) -> np.ndarray:
+                      stride: int = 2, clearance_m: float = 2.5, carve_m: float = 1.5) -> np.ndarray:
     """Mask pixels of ``views`` back-projected onto the horizontal plane ``z = height``
     (the top of a new or raised structure, from its triangulated roof points), where the
     plane lies at least ``clearance_m`` in front of T1 along the pixel's ray (not on an
-    existing roof of that height), kept within ``reach_m`` (plan view) of ``near_xy (N, 2)``. The sparse T2 points give a roof's height but only part of its
-    extent on weak texture; the masks give its extent."""
+    existing roof of that height), kept within ``reach_m`` (plan view) of ``near_xy (N, 2)``,
+    and not within ``carve_m`` of a free-space crossing (``free_space_crossings``). The
+    sparse T2 points give a roof's height but only part of its extent on weak texture; the
+    masks give its extent."""
     from scipy.spatial import cKDTree
 
     out = []
@@ -346,7 +348,34 @@ def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarra
         if len(X):
             dist, _ = tree.query(X[:, :2], k=1, distance_upper_bound=reach_m)
             out.append(X[np.isfinite(dist)])
-    return np.concatenate(out) if out else np.zeros((0, 3))
+    if not out:
+        return np.zeros((0, 3))
+    X = np.concatenate(out)
+    free = free_space_crossings(views, height, clearance_m)
+    if len(free) and len(X):
+        d, _ = cKDTree(free).query(X[:, :2], k=1, distance_upper_bound=carve_m)
+        X = X[~np.isfinite(d)]
+    return X
+
+
+def free_space_crossings(views: list[ViewRecord], height: float, clearance_m: float) -> np.ndarray:
+    """``(N, 2)`` plan positions where the sight lines of the views' triangulated T2 points
+    (changed or agreeing with T1) lying at least ``clearance_m`` under ``height`` cross the
+    plane ``z = height``: a camera saw each point, so no roof can stand there (free-space
+    carving; the points next to a new building -- an excavation beside it, the ground a
+    mask spills onto -- would otherwise lend the roof their back-projected extent)."""
+    out = []
+    for rec in views:
+        P = np.concatenate([rec.t2_changed, rec.t2_same]) if len(rec.t2_same) else rec.t2_changed
+        if not len(P):
+            continue
+        C = rec.pose.position
+        P = P[P[:, 2] < height - clearance_m]
+        if not len(P) or C[2] <= height:
+            continue
+        t = (C[2] - height) / (C[2] - P[:, 2])
+        out.append(C[:2] + t[:, None] * (P[:, :2] - C[:2]))
+    return np.concatenate(out) if out else np.zeros((0, 2))
 
 
 def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride: int = 2,

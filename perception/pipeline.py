@@ -200,11 +200,11 @@ class ChangePerception:
         pairs = []
         for fr in partners:
             t0 = time.perf_counter()
-            m = self.matcher.match(fr.features, feats)
+            pts_a, pts_b = self.matcher.match_points(fr.features, feats)
             timings["matching"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             try:
-                tv = two_view(fr.features.keypoints[m[:, 0]], feats.keypoints[m[:, 1]], self.K, fr.pose, reported,
+                tv = two_view(pts_a, pts_b, self.K, fr.pose, reported,
                               self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
                               icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
                               min_inliers=p.min_inliers)
@@ -277,7 +277,7 @@ class ChangePerception:
             if near is not None:
                 kp_s = np.clip(np.round((feats.keypoints + 0.5) * self.scale - 0.5).astype(int), 0, [shape[1] - 1, shape[0] - 1])
                 sel = near[kp_s[:, 1], kp_s[:, 0]]
-                f2 = Features(feats.keypoints[sel], feats.descriptors[sel], feats.image_shape)
+                f2 = feats.subset(sel)
             full_shape = (self.camera.height, self.camera.width)
             if hasattr(self.matcher, "detect_scaled"):
                 f1 = self.matcher.detect_scaled(rgb1, full_shape, mask=near)
@@ -303,7 +303,10 @@ class ChangePerception:
         # the fused mask also holds the silhouettes of the 3D change clusters (from the
         # latest views): textureless roofs and parts no partner overlapped
         if clusters and p.cluster_silhouettes:
-            fused = fused | (hull_silhouettes([c.points for c in clusters], self.K_s, pose.position, pose.rotation, shape) & ~dont)
+            sil = hull_silhouettes([c.points for c in clusters], self.K_s, pose.position, pose.rotation, shape) & ~dont
+            if consistent is not None:  # the dense check verified these pixels against T1
+                sil &= ~consistent
+            fused = fused | sil
         timings["extraction"] += time.perf_counter() - t0
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))

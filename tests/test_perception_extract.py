@@ -143,3 +143,35 @@ def test_new_roof_does_not_spread_over_a_neighbour_the_mask_spills_onto():
     assert lo[0] < -8 and hi[0] > 8  # the whole new roof
     assert hi[0] < 13, "the new roof was carried over the neighbour's"
     assert not new[0].evidence["completed"]
+
+
+def _segment_hits_box(c, pts, lo, hi):
+    """``(N,) bool``: the segment from ``c`` to each point crosses the box [lo, hi] (slabs)."""
+    d = pts - c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.asarray(lo) - c) / d
+        t1 = (np.asarray(hi) - c) / d
+    tmin = np.nanmax(np.minimum(t0, t1), axis=1)
+    tmax = np.nanmin(np.maximum(t0, t1), axis=1)
+    return (tmax >= tmin) & (tmax > 0) & (tmin < 1)
+
+
+def test_points_seen_under_the_roof_plane_carve_it():
+    # T2: a new 20 x 20 x 15 m building at the origin and, 6 m east of it, a 4 m deep pit
+    # (both in the masks); the pit's dug points were triangulated (seen from the cameras)
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 15)
+    pit = np.array([[x, y, z] for x in (16.0, 30.0) for y in (-10.0, 10.0) for z in (-4.0, 0.0)])
+    roof_xy = _roof_grid(-9, 9, -9, 9, 15.0)[:, :2]
+    dug = _roof_grid(16.5, 29.5, -9.5, 9.5, -3.0, step=1.0)
+    views = _views(t1, _silhouette(new, pit))
+    phantom = roof_plane_points(views, 15.0, roof_xy, 12.0)
+    for rec in views:  # each camera triangulated the dug points the new building does not hide
+        rec.t2_changed = dug[~_segment_hits_box(rec.pose.position, dug, (-10, -10, 0), (10, 10, 15))]
+    carved = roof_plane_points(views, 15.0, roof_xy, 12.0)
+    # without the sight lines the pit's mask pixels back-project onto the roof plane beside
+    # the building; the cameras saw the dug points through that plane, so it is carved
+    assert (phantom[:, 0] > 12.0).sum() > 50
+    assert (carved[:, 0] > 12.0).sum() <= 0.05 * (phantom[:, 0] > 12.0).sum()
+    on_roof = lambda p: ((np.abs(p[:, 0]) < 9) & (np.abs(p[:, 1]) < 9)).sum()  # noqa: E731
+    assert on_roof(carved) >= 0.95 * on_roof(phantom) > 100  # the roof itself is kept
