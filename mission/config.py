@@ -86,6 +86,7 @@ class PerceptionConfig(StrictModel):
                                                    "is not a change (0: off)")
     roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
+    bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
     jpeg_quality: int = Field(90, ge=10, le=100, description="JPEG quality of frames on the bus and on disk")
 
 

@@ -77,10 +77,21 @@ class DetectionParams:
     """T1 vegetation inside a mask counts as removal evidence (off: trees differ with the
     season and the wind and between a reconstruction and the world; measured on the demo
     scene: the small false 'removed' areas were street trees)"""
+    bridge_evidence: bool = False
+    """T1 bridge surface inside a mask counts as (removal or excavation-top) evidence (off:
+    a deck stands metres over the terrain model under it -- a river bed -- so a deck pixel
+    the dense check flags, a vehicle on it, reads as a removed structure; measured on the
+    demo scene: 3 of the 5 false hulls were such deck fragments)"""
     roof_extent: bool = True
     """a cluster with new structure takes the masks' extent at its roof height
     (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
     roof_reach_m: float = 12.0
+    roof_mask_support: float = 0.8
+    """a roof-plane point is kept when at least this fraction of the recent views that see
+    it mask it (the change voxels need 0.6): a facade's mask pixels back-project onto the
+    roof plane in a strip in front of the facade (up to h d / H wide), masked only in the
+    views that see that facade (measured on the demo's recorded flight: a raised
+    building's hull 0.55 -> 0.86 IoU, mean 0.69 -> 0.76)"""
     min_roof_points: int = 10
     """triangulated new-structure points a cluster needs for the roof extent (a cluster
     below ``min_cluster_points`` that has them is kept if its extent makes it up)"""

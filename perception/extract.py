@@ -43,6 +43,7 @@ from perception.geometry import Pose, backproject
 from planning.config import LABEL_ID
 
 VEGETATION = LABEL_ID["vegetation"]
+BRIDGE = LABEL_ID["bridge"]
 
 
 @dataclass
@@ -393,6 +394,8 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             m &= np.isfinite(rec.depth)
             if rec.label is not None and not params.vegetation_evidence:
                 m &= rec.label != VEGETATION
+            if rec.label is not None and not params.bridge_evidence:
+                m &= rec.label != BRIDGE
             if m.any():
                 X = backproject(np.where(m, rec.depth, np.inf), rec.K, rec.pose)[m].astype(np.float64)
                 # only raised T1 structure is evidence of its own (a removed volume); T1
@@ -457,7 +460,7 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             if len(R):
                 R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
                 v, h = view_consistency(R, np.zeros(len(R), bool), views)
-                R = R[(v >= min(params.min_view_support, len(views))) & (h >= 0.6 * v) & (h >= 1)]
+                R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
                 if len(R) and buildings is not None:
                     # a mask spilling onto a neighbour's roof must not carry the new roof
                     # over it: plane points over T1 buildings the change does not involve go

@@ -116,6 +116,18 @@ def test_trees_in_a_mask_are_not_removal_evidence():
     assert len(kept) == 1 and kept[0].kind == "removed"
 
 
+def test_a_bridge_deck_in_a_mask_is_not_removal_evidence():
+    # a 30 x 8 m deck 6 m over the terrain (a river bed under it): flagged pixels on it (a
+    # vehicle, the water beside it) must not read as a removed structure
+    t1 = box_mesh([(0.0, 0.0, 30.0, 8.0, 6.0)])
+    t1.face_labels[t1.face_object == 1] = LABEL_ID["bridge"]
+    views = _views(t1, _silhouette(box_corners(0, 0, 30, 8, 6)))
+    ground = GroundModel(t1)
+    assert extract_changes(views, ground, DetectionParams(min_cluster_points=10)) == []
+    kept = extract_changes(views, ground, DetectionParams(min_cluster_points=10, bridge_evidence=True))
+    assert len(kept) == 1 and kept[0].kind == "removed"
+
+
 @pytest.mark.parametrize("n", [0, 5])
 def test_roof_plane_needs_enough_new_points(n):
     t1 = box_mesh([])

@@ -1022,11 +1022,14 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     entries = []
     for ch in changes:
         if ch.what == "excavated":
+            # the dug volume: between the T1 and the T2 terrain where they differ (its
+            # sides slope over 5 m, so its hull is a frustum, not the pit's bounding box)
             x0, y0, x1, y1 = lay.pit
-            corners = _rect(x0, y0, x1, y1)
-            top = terrain1(corners).max() + 0.3
-            bot = terrain2(np.array([[(x0 + x1) / 2, (y0 + y1) / 2]]))[0] - 0.3
-            pts = np.concatenate([np.column_stack([corners, np.full(4, top)]), np.column_stack([corners, np.full(4, bot)])])
+            gx, gy = np.meshgrid(np.linspace(x0, x1, 61), np.linspace(y0, y1, 61))
+            xy = np.column_stack([gx.ravel(), gy.ravel()])
+            z1, z2 = terrain1(xy), terrain2(xy)
+            dug = z1 - z2 > 0.05
+            pts = np.concatenate([np.column_stack([xy[dug], z1[dug] + 0.3]), np.column_stack([xy[dug], z2[dug] - 0.3])])
         else:
             pts = []
             if ch.building in by1 and ch.what != "added":
