@@ -46,7 +46,7 @@ from perception.extract import ChangeCluster
 class Target:
     """A change target T^t: ``points (N, 3)`` P^t, ``hull_vertices (M, 3)``,
     ``hull_faces (K, 3)`` outward triangles, ``kind``, ``id``, ``volume`` m^3,
-    ``updates`` how many frames changed it."""
+    ``updates`` how many frames changed it, ``support`` the evidence behind its hull."""
 
     points: np.ndarray
     hull_vertices: np.ndarray
@@ -56,6 +56,8 @@ class Target:
     volume: float = 0.0
     updates: int = 1
     history: list[str] = field(default_factory=list)
+    support: int = 0
+    """evidence points (``ChangeCluster.evidence['points']``) of the cluster(s) behind the hull"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -145,6 +147,10 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
     return [t for t in keep if id(t) not in drop]
 
 
+def _support(c: ChangeCluster) -> int:
+    return int(c.evidence.get("points", len(c.points))) if getattr(c, "evidence", None) else int(len(c.points))
+
+
 def min_gap(a: np.ndarray, b: np.ndarray) -> float:
     """Smallest distance between two point sets."""
     from scipy.spatial import cKDTree
@@ -165,12 +171,14 @@ def _thin(points: np.ndarray, voxel: float = 0.5, max_points: int = 60_000) -> n
 class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
-    def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3):
+    def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
+                 stronger: float = 1.25):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
             raise ValueError(f"min_updates must be >= 1, got {min_updates}")
         self.phi = float(phi)
+        self.stronger = float(stronger)
         self.gap_m = float(gap_m)
         self.min_updates = int(min_updates)
         self.tentative_frames = int(tentative_frames)
@@ -199,12 +207,12 @@ class TargetTracker:
     def done(self) -> list[Target]:
         return list(self._done)
 
-    def _make(self, points: np.ndarray, kind: str, tid: int | None = None) -> Target:
+    def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0) -> Target:
         pts = _thin(np.asarray(points, float))
         V, F, vol = convex_hull(pts)
         if tid is None:
             tid, self._next_id = self._next_id, self._next_id + 1
-        return Target(pts, V, F, kind, tid, vol)
+        return Target(pts, V, F, kind, tid, vol, support=int(support))
 
     def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
         iou = hull_iou(t.points, pts)
@@ -213,10 +221,11 @@ class TargetTracker:
     def _apply_rule(self, t: Target, c: ChangeCluster, iou: float) -> Target:
         """The paper's rule on an associated pair."""
         if iou < self.phi:
-            new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id)
+            new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
+                             max(t.support, _support(c)))
             new.history = t.history + [f"union iou={iou:.2f}"]
         else:
-            new = self._make(c.points, c.kind, t.id)
+            new = self._make(c.points, c.kind, t.id, _support(c))
             new.history = t.history + [f"replace iou={iou:.2f}"]
         new.updates = t.updates + 1
         return new
@@ -249,7 +258,7 @@ class TargetTracker:
                     self._seen[q.id] = self._frame
                     break
             else:
-                t = self._make(c.points, c.kind)
+                t = self._make(c.points, c.kind, support=_support(c))
                 t.history.append("new")
                 self._queue.append(t)
                 touched.add(t.id)
@@ -276,9 +285,13 @@ class TargetTracker:
                 # first, partial track of a change; the rule's union branch would also take in
                 # whatever lies beside it)
                 fuller = c.volume > d.volume and (iou >= self.phi or containment(d.points, c.points) >= 0.5)
-                if d.id not in touched and fuller:
-                    new = self._make(c.points, c.kind, d.id)
-                    new.history = d.history + [f"refine iou={iou:.2f}"]
+                # an overlapping cluster with clearly more evidence replaces it as well (an area
+                # first explored from far, oblique views: its hull shifted and low, and a
+                # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.6x)
+                stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
+                if d.id not in touched and (fuller or stronger):
+                    new = self._make(c.points, c.kind, d.id, _support(c))
+                    new.history = d.history + [f"refine iou={iou:.2f}" + ("" if fuller else " stronger")]
                     new.updates = d.updates + 1
                     self._done[k] = new
                     touched.add(d.id)

@@ -137,3 +137,23 @@ def test_an_explored_partial_track_is_replaced_by_a_view_that_contains_it():
     tr.update([whole], np.zeros(3))
     assert tr.done[0].points[:, 0].max() > 24 and "refine" in tr.done[0].history[-1]
     assert tr.current is None and not tr.queue
+
+
+def test_an_explored_area_is_replaced_by_an_overlapping_cluster_with_clearly_more_evidence():
+    # first explored from far, oblique views: a hull shifted 10 m east and too low
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    far = ChangeCluster(box_points([10, 0, 0], [30, 20, 12]), "added", evidence={"points": 360})
+    far.volume = 20 * 20 * 12
+    tr.update([far], np.zeros(3))
+    tr.finish_current()
+    # a later pass overhead: the building where it is (IoU with the first hull ~0.3 > 0,
+    # under phi once the heights differ, and it holds under half of the first hull)
+    near = ChangeCluster(box_points([0, 0, 0], [18, 20, 25], seed=2), "added", evidence={"points": 300})
+    near.volume = 18 * 20 * 25
+    tr.update([near], np.zeros(3))  # not clearly more evidence: the explored hull stays
+    assert tr.done[0].points[:, 0].min() > 9
+    near.evidence = {"points": 600}
+    tr.update([near], np.zeros(3))
+    assert tr.done[0].points[:, 0].min() < 1 and tr.done[0].points[:, 0].max() < 19
+    assert "stronger" in tr.done[0].history[-1] and tr.done[0].support == 600
+    assert tr.current is None and not tr.queue  # never re-opened
