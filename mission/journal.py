@@ -328,8 +328,8 @@ def closed_hull(vertices: np.ndarray, faces: np.ndarray | None, *, where: str = 
         hull = trimesh.convex.convex_hull(vertices)
     except Exception as exc:  # qhull: flat or degenerate point set
         raise JournalError(f"{where}: no 3D convex hull of its vertices (flat or degenerate): {exc}") from None
-    if not hull.is_volume:
-        raise JournalError(f"{where}: the convex hull of its vertices is not a closed volume")
+    if not hull.is_volume or not hull.volume > 1e-9:
+        raise JournalError(f"{where}: the convex hull of its vertices is not a closed volume (flat or degenerate)")
     return hull
 
 
