@@ -172,13 +172,14 @@ class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
     def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
-                 stronger: float = 1.25):
+                 stronger: float = 1.25, refine_off_nadir_deg: float = 40.0):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
             raise ValueError(f"min_updates must be >= 1, got {min_updates}")
         self.phi = float(phi)
         self.stronger = float(stronger)
+        self.refine_off_nadir_deg = float(refine_off_nadir_deg)
         self.gap_m = float(gap_m)
         self.min_updates = int(min_updates)
         self.tentative_frames = int(tentative_frames)
@@ -277,6 +278,12 @@ class TargetTracker:
         for exploration. True when the cluster belonged to an explored area."""
         for k, d in enumerate(self._done):
             assoc, iou = self._associated(d, c.points)
+            if assoc and self._off_nadir_deg(c.points) > self.refine_off_nadir_deg:
+                # seen from far and low: a facade's mask pixels back-project onto the roof
+                # plane in a strip up to h tan(angle) wide, and the roof is foreshortened;
+                # the area's exploration saw it from above (measured on a demo flight: a
+                # raised building's hull grew 11 m toward views 120-200 m away)
+                return True
             if assoc:
                 # only the replace branch, and only by a hull no smaller: a cluster from
                 # views passing by covers less of the area than its exploration did, and a
@@ -297,6 +304,11 @@ class TargetTracker:
                     touched.add(d.id)
                 return True
         return False
+
+    def _off_nadir_deg(self, points: np.ndarray) -> float:
+        """Angle from the vertical of the line from the drone to the centroid of ``points``."""
+        d = np.asarray(points, float).mean(axis=0) - self._last_position
+        return float(np.degrees(np.arctan2(np.hypot(d[0], d[1]), max(-d[2], 1e-6))))
 
     def _pop_nearest(self) -> None:
         ready = [k for k, q in enumerate(self._queue) if q.updates >= self.min_updates]

@@ -9,6 +9,9 @@ from perception.extract import ChangeCluster
 from perception.track import TargetTracker, convex_hull, hull_iou
 
 
+OVER = np.array([10.0, 10.0, 120.0])  # the drone over the test areas (120 m up)
+
+
 def box_points(lo, hi, n=400, seed=0):
     rng = np.random.default_rng(seed)
     return rng.uniform(lo, hi, (n, 3))
@@ -35,16 +38,16 @@ def test_convex_hull_faces_point_outward():
 def test_partial_view_is_merged_and_fresh_view_replaces():
     tr = TargetTracker(phi=0.3, min_updates=1)
     west = ChangeCluster(box_points([0, 0, 0], [10, 20, 15]), "added")
-    t = tr.update([west], np.zeros(3))
+    t = tr.update([west], OVER)
     assert t is not None and t.kind == "added"
     # the east half of the same building, touching the west half: IoU 0 < phi, associated -> union
     east = ChangeCluster(box_points([10.5, 0, 0], [20, 20, 15], seed=2), "added")
-    t = tr.update([east], np.zeros(3))
+    t = tr.update([east], OVER)
     assert t.points[:, 0].min() < 1 and t.points[:, 0].max() > 19
     assert "union" in t.history[-1]
     # a full, overlapping reconstruction (IoU >= phi) replaces the target
     full = ChangeCluster(box_points([0, 0, 0], [20, 20, 16], seed=3), "added")
-    t = tr.update([full], np.zeros(3))
+    t = tr.update([full], OVER)
     assert "replace" in t.history[-1] and t.points[:, 2].max() > 15.5
     assert len(tr.queue) == 0 and t.id == 1
 
@@ -61,7 +64,7 @@ def test_disjoint_far_cluster_is_queued_not_merged():
     tr.finish_current()
     assert tr.current is not None and tr.current.kind == "removed" and len(tr.done) == 1
     # seeing the explored area again does not bring it back
-    t = tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=5), "added")], np.zeros(3))
+    t = tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=5), "added")], OVER)
     assert t.kind == "removed" and not tr.queue
     tr.finish_current()
     assert tr.current is None and len(tr.done) == 2
@@ -71,11 +74,11 @@ def test_new_area_is_confirmed_by_a_second_frame_and_one_offs_are_forgotten():
     tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2)
     real = lambda seed: ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=seed), "added")
     ghost = ChangeCluster(box_points([60, 0, 0], [70, 10, 10], seed=9), "removed")
-    assert tr.update([real(0), ghost], np.zeros(3)) is None
+    assert tr.update([real(0), ghost], OVER) is None
     assert len(tr.tentative) == 2 and not tr.queue
-    t = tr.update([real(1)], np.zeros(3))
+    t = tr.update([real(1)], OVER)
     assert t is not None and t.kind == "added" and t.updates == 2
-    tr.update([], np.zeros(3))
+    tr.update([], OVER)
     assert not tr.tentative  # the ghost was seen once only
     tr.finish_current()
     assert tr.current is None and len(tr.done) == 1
@@ -90,21 +93,21 @@ def test_an_explored_area_is_refined_by_a_larger_view_but_never_reopened_or_grow
     tr = TargetTracker(phi=0.3, min_updates=1)
     part = ChangeCluster(box_points([0, 0, 0], [12, 20, 15]), "added")
     part.volume = 12 * 20 * 15
-    tr.update([part], np.zeros(3))
+    tr.update([part], OVER)
     tr.finish_current()
     assert tr.current is None and len(tr.done) == 1
     # later views see the whole building (IoU 0.6 >= phi, larger): the explored hull grows
     whole = ChangeCluster(box_points([0, 0, 0], [20, 20, 15], seed=4), "added")
     whole.volume = 20 * 20 * 15
-    assert tr.update([whole], np.zeros(3)) is None and not tr.queue
+    assert tr.update([whole], OVER) is None and not tr.queue
     assert tr.done[0].points[:, 0].max() > 19 and "refine" in tr.done[0].history[-1]
     # a smaller partial view does not shrink it
-    tr.update([part], np.zeros(3))
+    tr.update([part], OVER)
     assert tr.done[0].points[:, 0].max() > 19
     # a neighbour touching it (IoU 0) is neither merged into it nor queued
     beside = ChangeCluster(box_points([21, 0, 0], [40, 20, 10], seed=6), "removed")
     beside.volume = 19 * 20 * 10
-    tr.update([beside], np.zeros(3))
+    tr.update([beside], OVER)
     assert tr.done[0].points[:, 0].max() < 21 and tr.current is None and not tr.queue
 
 
@@ -130,11 +133,11 @@ def test_an_explored_partial_track_is_replaced_by_a_view_that_contains_it():
     tr = TargetTracker(phi=0.3, min_updates=1)
     corner = ChangeCluster(box_points([0, 0, 0], [5, 5, 8]), "added")   # a first glimpse
     corner.volume = 200.0
-    tr.update([corner], np.zeros(3))
+    tr.update([corner], OVER)
     tr.finish_current()
     whole = ChangeCluster(box_points([0, 0, 0], [25, 30, 14], seed=3), "added")  # IoU ~0.02
     whole.volume = 25 * 30 * 14
-    tr.update([whole], np.zeros(3))
+    tr.update([whole], OVER)
     assert tr.done[0].points[:, 0].max() > 24 and "refine" in tr.done[0].history[-1]
     assert tr.current is None and not tr.queue
 
@@ -144,16 +147,31 @@ def test_an_explored_area_is_replaced_by_an_overlapping_cluster_with_clearly_mor
     tr = TargetTracker(phi=0.3, min_updates=1)
     far = ChangeCluster(box_points([10, 0, 0], [30, 20, 12]), "added", evidence={"points": 360})
     far.volume = 20 * 20 * 12
-    tr.update([far], np.zeros(3))
+    tr.update([far], OVER)
     tr.finish_current()
     # a later pass overhead: the building where it is (IoU with the first hull ~0.3 > 0,
     # under phi once the heights differ, and it holds under half of the first hull)
     near = ChangeCluster(box_points([0, 0, 0], [18, 20, 25], seed=2), "added", evidence={"points": 300})
     near.volume = 18 * 20 * 25
-    tr.update([near], np.zeros(3))  # not clearly more evidence: the explored hull stays
+    tr.update([near], OVER)  # not clearly more evidence: the explored hull stays
     assert tr.done[0].points[:, 0].min() > 9
     near.evidence = {"points": 600}
-    tr.update([near], np.zeros(3))
+    tr.update([near], OVER)
     assert tr.done[0].points[:, 0].min() < 1 and tr.done[0].points[:, 0].max() < 19
     assert "stronger" in tr.done[0].history[-1] and tr.done[0].support == 600
     assert tr.current is None and not tr.queue  # never re-opened
+
+
+def test_an_explored_area_is_not_refined_from_far_low_views():
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    roof = ChangeCluster(box_points([0, 0, 0], [20, 20, 25]), "added", evidence={"points": 400})
+    roof.volume = 20 * 20 * 25
+    tr.update([roof], OVER)
+    tr.finish_current()
+    # seen from 150 m away at 120 m (about 50 deg off nadir): the roof plus a facade strip
+    strip = ChangeCluster(box_points([0, 0, 0], [20, 31, 25], seed=5), "added", evidence={"points": 700})
+    strip.volume = 20 * 31 * 25
+    assert tr.update([strip], np.array([10.0, 160.0, 120.0])) is None and not tr.queue
+    assert tr.done[0].points[:, 1].max() < 21  # kept, and absorbed (not queued)
+    tr.update([strip], OVER)  # the same cluster seen from above refines it
+    assert tr.done[0].points[:, 1].max() > 30
