@@ -106,25 +106,19 @@ def test_completion_needs_the_roof_not_a_facade():
     assert a and a[0].evidence["completed"]  # A itself is completed with its T1 object
 
 
-def test_trees_in_a_mask_are_not_removal_evidence():
-    t1 = box_mesh([(0.0, 0.0, 12.0, 12.0, 10.0)])
-    t1.face_labels[t1.face_object == 1] = LABEL_ID["vegetation"]
-    views = _views(t1, _silhouette(box_corners(0, 0, 12, 12, 10)))
-    ground = GroundModel(t1)
-    assert extract_changes(views, ground, DetectionParams(min_cluster_points=10)) == []
-    kept = extract_changes(views, ground, DetectionParams(min_cluster_points=10, vegetation_evidence=True))
-    assert len(kept) == 1 and kept[0].kind == "removed"
-
-
-def test_a_bridge_deck_in_a_mask_is_not_removal_evidence():
+@pytest.mark.parametrize("label, box, flag", [
+    ("vegetation", (0.0, 0.0, 12.0, 12.0, 10.0), "vegetation_evidence"),  # trees differ anyway
     # a 30 x 8 m deck 6 m over the terrain (a river bed under it): flagged pixels on it (a
     # vehicle, the water beside it) must not read as a removed structure
-    t1 = box_mesh([(0.0, 0.0, 30.0, 8.0, 6.0)])
-    t1.face_labels[t1.face_object == 1] = LABEL_ID["bridge"]
-    views = _views(t1, _silhouette(box_corners(0, 0, 30, 8, 6)))
+    ("bridge", (0.0, 0.0, 30.0, 8.0, 6.0), "bridge_evidence"),
+])
+def test_trees_and_bridge_decks_in_a_mask_are_not_removal_evidence(label, box, flag):
+    t1 = box_mesh([box])
+    t1.face_labels[t1.face_object == 1] = LABEL_ID[label]
+    views = _views(t1, _silhouette(box_corners(*box)))
     ground = GroundModel(t1)
     assert extract_changes(views, ground, DetectionParams(min_cluster_points=10)) == []
-    kept = extract_changes(views, ground, DetectionParams(min_cluster_points=10, bridge_evidence=True))
+    kept = extract_changes(views, ground, DetectionParams(min_cluster_points=10, **{flag: True}))
     assert len(kept) == 1 and kept[0].kind == "removed"
 
 

@@ -142,13 +142,20 @@ def test_an_explored_partial_track_is_replaced_by_a_view_that_contains_it():
     assert tr.current is None and not tr.queue
 
 
+def _explored(points, volume, support):
+    """A tracker whose one area (an 'added' cluster of ``support`` evidence points, seen
+    from overhead) has been explored."""
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    c = ChangeCluster(points, "added", evidence={"points": support})
+    c.volume = volume
+    tr.update([c], OVER)
+    tr.finish_current()
+    return tr
+
+
 def test_an_explored_area_is_replaced_by_an_overlapping_cluster_with_clearly_more_evidence():
     # first explored from far, oblique views: a hull shifted 10 m east and too low
-    tr = TargetTracker(phi=0.3, min_updates=1)
-    far = ChangeCluster(box_points([10, 0, 0], [30, 20, 12]), "added", evidence={"points": 360})
-    far.volume = 20 * 20 * 12
-    tr.update([far], OVER)
-    tr.finish_current()
+    tr = _explored(box_points([10, 0, 0], [30, 20, 12]), 20 * 20 * 12, 360)
     # a later pass overhead: the building where it is (IoU with the first hull ~0.3 > 0,
     # under phi once the heights differ, and it holds under half of the first hull)
     near = ChangeCluster(box_points([0, 0, 0], [18, 20, 25], seed=2), "added", evidence={"points": 300})
@@ -163,11 +170,7 @@ def test_an_explored_area_is_replaced_by_an_overlapping_cluster_with_clearly_mor
 
 
 def test_an_explored_area_is_not_refined_from_far_low_views():
-    tr = TargetTracker(phi=0.3, min_updates=1)
-    roof = ChangeCluster(box_points([0, 0, 0], [20, 20, 25]), "added", evidence={"points": 400})
-    roof.volume = 20 * 20 * 25
-    tr.update([roof], OVER)
-    tr.finish_current()
+    tr = _explored(box_points([0, 0, 0], [20, 20, 25]), 20 * 20 * 25, 400)
     # seen from 150 m away at 120 m (about 50 deg off nadir): the roof plus a facade strip
     strip = ChangeCluster(box_points([0, 0, 0], [20, 31, 25], seed=5), "added", evidence={"points": 700})
     strip.volume = 20 * 31 * 25
