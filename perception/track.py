@@ -294,7 +294,7 @@ class TargetTracker:
                 fuller = c.volume > d.volume and (iou >= self.phi or containment(d.points, c.points) >= 0.5)
                 # an overlapping cluster with clearly more evidence replaces it as well (an area
                 # first explored from far, oblique views: its hull shifted and low, and a
-                # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.6x)
+                # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.69)
                 stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
                 if d.id not in touched and (fuller or stronger):
                     new = self._make(c.points, c.kind, d.id, _support(c))
