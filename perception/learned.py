@@ -148,6 +148,11 @@ def _mask_at(mask: np.ndarray | None, wh: tuple[int, int]) -> np.ndarray | None:
     return cv2.resize(mask.astype(np.uint8), wh, interpolation=cv2.INTER_NEAREST) > 0
 
 
+def _unprefixed(sd: dict, prefix: str = "matcher.") -> dict:
+    """A state_dict without the ``matcher.`` prefix of checkpoints saved from a training wrapper."""
+    return {k[len(prefix):] if k.startswith(prefix) else k: v for k, v in sd.items()}
+
+
 class DiskLightGlueMatcher:
     """DISK keypoints + descriptors, LightGlue matching (module docstring).
     ``filter_threshold``: LightGlue's match score threshold (0.1, the preset's)."""
@@ -173,8 +178,8 @@ class DiskLightGlueMatcher:
             lg_sd = _state_dict(ckpt, "lightglue", path, expected)
             disk_file = lg_file = path
         # cvg/LightGlue's released files name the layers self_attn.i / cross_attn.i
-        lg_sd = {re.sub(r"^(self|cross)_attn\.(\d+)\.", r"transformers.\2.\1_attn.",
-                        k[len("matcher."):] if k.startswith("matcher.") else k): v for k, v in lg_sd.items()}
+        lg_sd = {re.sub(r"^(self|cross)_attn\.(\d+)\.", r"transformers.\2.\1_attn.", k): v
+                 for k, v in _unprefixed(lg_sd).items()}
         self.disk = KF.DISK(desc_dim=128)
         _fit(self.disk, disk_sd, disk_file, "kornia DISK(desc_dim=128)")
         self.lightglue = KF.LightGlue(features=None, input_dim=128, filter_threshold=float(filter_threshold))
@@ -243,7 +248,7 @@ class LoftrMatcher:
         torch, KF = _torch_kornia()
         expected = "LoFTR weights: {'state_dict': ...} (loftr_outdoor.ckpt) or a LoFTR state_dict"
         sd = _state_dict(_load(path, expected), "state_dict", path, expected)
-        sd = {k[len("matcher."):] if k.startswith("matcher.") else k: v for k, v in sd.items()}
+        sd = _unprefixed(sd)
         self.net = KF.LoFTR(pretrained=None)
         _fit(self.net, sd, path, "kornia LoFTR(pretrained=None) (the default outdoor config)")
         self.net.coarse_matching.thr = float(threshold)  # coarse dual-softmax confidence a match needs
