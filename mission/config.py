@@ -87,6 +87,8 @@ class PerceptionConfig(StrictModel):
     roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
+    new_structure_occludes: bool = Field(True, description="T1 points that detected new structure hides from a view "
+                                                           "get no vote from that view")
     jpeg_quality: int = Field(90, ge=10, le=100, description="JPEG quality of frames on the bus and on disk")
 
 

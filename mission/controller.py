@@ -1031,8 +1031,7 @@ class MissionController:
         self._hull_sig = sig
         with self._jlock:
             self._hull_records = self.journal.write_hulls([(x.hull_vertices, x.hull_faces) for x in targets], self.bundle.geo,
-                                                          properties=[{"kind": x.kind, "target_id": int(x.id)}
-                                                                      for x in targets])
+                                                          properties=[x.properties() for x in targets])
         return self._hull_records
 
     def _publish_planner(self, nxt) -> None:

@@ -316,7 +316,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
 
     targets = final_targets(targets, cfg.perception.min_change_volume_m3)
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
-    records = journal.write_hulls(hulls, bundle.geo, properties=[{"kind": t.kind, "target_id": int(t.id)} for t in targets])
+    records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array
     length = journal.write_path(track[:, 1:], bundle.geo, record=True)
     nbv = planner.step_times if planner is not None else []

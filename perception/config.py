@@ -99,6 +99,10 @@ class DetectionParams:
     """a T1 point in a mask with a T2 point agreeing with T1 within this is not a change"""
     min_view_support: int = 2
     """a change voxel must be seen changed in this many views (consistency across views)"""
+    new_structure_occludes: bool = True
+    """T1 points that new structure (a cluster with ``min_roof_points`` triangulated T2
+    points, found in this or an earlier frame) hides from a view get no vote from it: the
+    mask there shows the new structure (extract.Occluder)"""
 
     @classmethod
     def from_config(cls, config: Any | None) -> "DetectionParams":

@@ -83,6 +83,94 @@ class ViewRecord:
     label: np.ndarray | None = None
 
 
+@dataclass
+class Occluder:
+    """New structure as a convex volume (the hull of an extracted cluster with new
+    structure): facets ``A x <= b`` and the plan footprint ``A2 xy <= b2``. A T1 point
+    that a view sees through it is hidden from that view in T2: the view's mask there
+    shows the new structure, not a removal (measured on a 0.4 km^2 city: an 80 m
+    extension hid its neighbours' roofs from the views beside it, and 7 of them became
+    false 'removed' hulls)."""
+
+    A: np.ndarray
+    b: np.ndarray
+    A2: np.ndarray
+    b2: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def from_points(cls, points: np.ndarray, grow_m: float = 2.0) -> "Occluder | None":
+        """The hull of ``points (N, 3)`` grown by ``grow_m``: sparse points under-cover a
+        structure's edges (measured: an extension's hull 3 m short of its wall)."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        points = np.asarray(points, dtype=np.float64)
+        try:
+            h3, h2 = ConvexHull(points), ConvexHull(points[:, :2])
+        except (QhullError, ValueError):
+            return None
+        return cls(h3.equations[:, :3], grow_m - h3.equations[:, 3], h2.equations[:, :2], grow_m - h2.equations[:, 2],
+                   points.min(0) - grow_m, points.max(0) + grow_m)
+
+    def under(self, X: np.ndarray, margin_m: float = 1.0) -> np.ndarray:
+        """``(N,) bool``: points within ``margin_m`` of the footprint in plan (the old roof
+        under a raised building's new floors, a facade an extension covers): the new
+        structure hides them because it *is* the change there."""
+        return np.all(X[:, :2] @ self.A2.T - self.b2 <= margin_m, axis=1)
+
+    def hides(self, origin: np.ndarray, X: np.ndarray, margin_m: float = 1.0) -> np.ndarray:
+        """``(N,) bool``: the segment from ``origin (3,)`` to each of ``X (N, 3)`` passes
+        through the volume before the last ``margin_m`` (Cyrus-Beck clipping)."""
+        out = np.zeros(len(X), bool)
+        if not len(X):
+            return out
+        o = np.asarray(origin, dtype=np.float64)
+        near = np.all(np.minimum(X, o) <= self.hi, axis=1) & np.all(np.maximum(X, o) >= self.lo, axis=1)
+        idx = np.flatnonzero(near)
+        if not len(idx):
+            return out
+        d = X[idx] - o
+        num = self.b - self.A @ o  # (F,): A (o + t d) <= b  <=>  t (A d) <= num
+        den = d @ self.A.T  # (n, F)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / den
+        enter = np.max(np.where(den < -1e-12, t, -np.inf), axis=1, initial=-np.inf)
+        leave = np.min(np.where(den > 1e-12, t, np.inf), axis=1, initial=np.inf)
+        outside = np.any((np.abs(den) <= 1e-12) & (num < 0), axis=1)
+        t1 = 1.0 - margin_m / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        out[idx] = (np.maximum(enter, 0.0) < np.minimum(leave, t1)) & ~outside
+        return out
+
+
+def new_structure_occluders(clusters: list["ChangeCluster"], min_points: int) -> list[Occluder]:
+    """Occluders of the clusters with new structure (``t2_added >= min_points``)."""
+    out = []
+    for c in clusters:
+        if c.evidence.get("t2_added", 0) >= min_points:
+            o = Occluder.from_points(c.points)
+            if o is not None:
+                out.append(o)
+    return out
+
+
+def remember_occluders(memory: list[Occluder], found: list[Occluder], max_count: int = 64,
+                       overlap: float = 0.5) -> list[Occluder]:
+    """``memory`` with ``found`` added: a new occluder replaces the ones whose plan
+    bounding box overlaps it by ``overlap`` of the smaller (a later, fuller view of the
+    same structure); the oldest go beyond ``max_count``."""
+    out = list(memory)
+    for o in found:
+        keep = []
+        for m in out:
+            ov = np.maximum(0.0, np.minimum(o.hi[:2], m.hi[:2]) - np.maximum(o.lo[:2], m.lo[:2])).prod()
+            small = min(np.prod(np.maximum(o.hi[:2] - o.lo[:2], 0.5)), np.prod(np.maximum(m.hi[:2] - m.lo[:2], 0.5)))
+            if ov < overlap * small:
+                keep.append(m)
+        out = keep + [o]
+    return out[-max_count:]
+
+
 class GroundModel:
     """Terrain height ``z(x, y)`` of T1: median height of the nearest terrain face
     centroids (all faces' lowest ones when nothing is labelled terrain)."""
@@ -152,8 +240,25 @@ class BuildingObjects:
         self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
+    def _abutting(self, new_structure: np.ndarray, attach_m: float, min_points: int = 3) -> set[int]:
+        """Objects whose wall rises beside new structure: at least ``min_points`` new
+        points have a point of the object within ``attach_m`` in plan at or above their
+        height (an extension against a taller building; its roof points stop short of
+        the wall, where the wall hides the roof from the views on the other side)."""
+        from scipy.spatial import cKDTree
+
+        if getattr(self, "_xy_tree", None) is None:
+            self._xy_tree = cKDTree(self.points[:, :2])
+        counts: dict[int, int] = {}
+        for p, near in zip(new_structure, self._xy_tree.query_ball_point(new_structure[:, :2], attach_m)):
+            if near:
+                near = np.asarray(near)
+                for g in np.unique(self.group[near[self.points[near, 2] >= p[2] - 1.0]]):
+                    counts[int(g)] = counts.get(int(g), 0) + 1
+        return {g for g, c in counts.items() if c >= min_points}
+
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
-                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3) -> list[int]:
+                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3, attach_m: float = 4.0) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
         that the change involves as a whole: either new structure (``new_structure``,
         T2 points above T1: an extension or a raise) touches it with 5 points, or the
@@ -162,24 +267,26 @@ class BuildingObjects:
         raised building's old roof
         is inside every view's mask, while a mask that spills from a change onto a
         neighbour's facade touches the neighbour without reaching its roof (measured on
-        the demo scene: the facade beside a removed building)."""
+        the demo scene: the facade beside a removed building). New structure abutting an
+        object's wall within ``attach_m`` in plan (``_abutting``) involves it too."""
         from scipy.spatial import cKDTree
 
         if self.tree is None or not len(cluster):
             return []
         d, idx = self.tree.query(cluster, k=1, distance_upper_bound=contact_m)
         hit = np.isfinite(d)
-        if not hit.any():
+        if not hit.any() and (new_structure is None or not len(new_structure)):
             return []
         g, n = np.unique(self.group[idx[hit]], return_counts=True)
-        out = []
         new_hit = set()
         if new_structure is not None and len(new_structure):
             dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
             gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
             new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
+            new_hit |= self._abutting(new_structure, attach_m)
+        out = sorted(new_hit - {int(a) for a in g})  # abutting new structure, not within contact
         for a, c in zip(g, n):
-            if c < max(5, min_fraction * len(cluster)):
+            if c < max(5, min_fraction * len(cluster)) and int(a) not in new_hit:
                 continue
             if int(a) not in new_hit:
                 pts = self.points_of(int(a))
@@ -225,15 +332,18 @@ def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarra
 
 
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
-                     behind: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = ()) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
-    points vote where T1 shows them (depth within 1.5 m + 1 %), T2 points where they are
-    not behind T1. Masks are dilated by ``tolerance_px`` (pose residuals)."""
+    points vote where T1 shows them (depth within 1.5 m + 1 %) and no new structure
+    (``occluders``) stands between them and the camera, T2 points where they are not
+    behind T1. Masks are dilated by ``tolerance_px`` (pose residuals)."""
     import cv2
 
     votes = np.zeros(len(points), np.int32)
     hits = np.zeros(len(points), np.int32)
     behind = np.zeros(len(points), bool) if behind is None else np.asarray(behind, bool)
+    # T1 points each occluder can hide (not those it stands on: they are its change)
+    hideable = [np.asarray(from_t1, bool) & ~o.under(points) for o in occluders]
     for rec in views:
         h, w = rec.mask.shape
         u, v, z = _project(points, rec)
@@ -248,6 +358,10 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
         # T2 points behind T1 (uncovered ground, an excavation) lie behind T1 by nature:
         # they vote wherever they project (the T1 surface in front of them is what changed)
         seen = np.where(from_t1[idx], np.abs(d - zi) < tol, (zi < d + tol) | behind[idx])
+        for o, can in zip(occluders, hideable):
+            c = np.flatnonzero(seen & can[idx])
+            if len(c):
+                seen[c[o.hides(rec.pose.position, points[idx[c]])]] = False
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
         m = rec.mask
         if tolerance_px:
@@ -380,9 +494,20 @@ def free_space_crossings(views: list[ViewRecord], height: float, clearance_m: fl
 
 
 def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride: int = 2,
-                    buildings: BuildingObjects | None = None) -> list[ChangeCluster]:
+                    buildings: BuildingObjects | None = None, occluders: list[Occluder] | tuple = ()) -> list[ChangeCluster]:
     """Candidate change targets from ``views`` (the recent sequence, newest last); see the
-    module docstring. ``params`` is a ``perception.config.DetectionParams``."""
+    module docstring. ``params`` is a ``perception.config.DetectionParams``; ``occluders``:
+    new structure known from earlier frames. New structure found here hides T1 points too:
+    when it does, the clusters are extracted once more with it."""
+    clusters = _extract(views, ground, params, stride, buildings, list(occluders))
+    found = new_structure_occluders(clusters, params.min_roof_points) if params.new_structure_occludes else []
+    if found and any(c.evidence.get("t1_raised", 0) for c in clusters):
+        clusters = _extract(views, ground, params, stride, buildings, list(occluders) + found)
+    return clusters
+
+
+def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
+             buildings: BuildingObjects | None, occluders: list[Occluder]) -> list[ChangeCluster]:
     from scipy.spatial import cKDTree
 
     pts, src = [], []  # src: 0 = T1 surface in mask, 1 = T2 added, 2 = T2 removed (uncovered ground)
@@ -416,6 +541,7 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
     # T2 refutes T1: a T1 surface point in a mask with a triangulated T2 point that agrees
     # with T1 next to it is still there (a view's occlusion artefact, not a removal)
     same = [rec.t2_same for rec in views if len(rec.t2_same)]
+    same_pts = np.concatenate(same) if same else None
     if same and (S == 0).any():
         d, _ = cKDTree(np.concatenate(same)).query(P, k=1, distance_upper_bound=params.refute_m)
         keep = ~((S == 0) & np.isfinite(d))
@@ -431,7 +557,8 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             P, S = np.concatenate([P, F]), np.concatenate([S, np.zeros(len(F), np.int8)])
     keep = _voxel_unique(P, S, params.voxel_m)
     P, S = P[keep], S[keep]
-    votes, hits = view_consistency(P, S == 0, views, behind=S == 2)
+    votes, hits = view_consistency(P, S == 0, views, behind=S == 2,
+                                   occluders=occluders if params.new_structure_occludes else ())
     ok = (votes >= min(params.min_view_support, len(views))) & (hits >= 0.6 * votes) & (hits >= 1)
     P, S = P[ok], S[ok]
     min_roof = params.min_roof_points if params.roof_extent else params.min_cluster_points
@@ -476,6 +603,12 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         # uncovered ground at ground level carries no volume; outside the old structure
         # (mask and triangulation noise) it only widens the hull
         flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
+        n_uncovered = int((Qs == 2).sum())  # T2 points seen through the T1 surface (before the drop)
+        S0 = Q[Qs == 0]
+        n_same_near = 0
+        if len(S0) and same_pts is not None:
+            dd, _ = cKDTree(S0).query(same_pts, k=1, distance_upper_bound=3.0)
+            n_same_near = int(np.isfinite(dd).sum())
         if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
             Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
@@ -489,7 +622,7 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
         full = np.concatenate([Q, down]) if len(down) else Q
         completed: list[int] = []
         if buildings is not None and params.complete_buildings:
-            completed = buildings.touching(full, new_structure=new)
+            completed = buildings.touching(full, new_structure=Q[Qs == 1])  # triangulated + roof plane
             if completed:
                 full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
         vol = hull_volume(full)
@@ -501,7 +634,7 @@ def extract_changes(views: list[ViewRecord], ground: GroundModel, params, stride
             kind = "removed"
         else:
             kind = "mixed"
-        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
+        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()), "t2_behind": n_uncovered, "same_near": n_same_near, "s0": int(len(S0)),
                     "points": int(len(Q)), "completed": completed}
         clusters.append(ChangeCluster(full, kind, vol, evidence))
     return clusters

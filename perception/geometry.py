@@ -299,13 +299,15 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
                       K: np.ndarray, pose_j: Pose, pose_i: Pose, window: int = 7, min_texture: float = 6.0,
                       visibility_m: float = 1.0, normal_j: np.ndarray | None = None,
                       min_incidence_cos: float = 0.35, depth_tolerance_m: float = 0.0,
-                      max_steps: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                      max_steps: int = 3, hidden: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Dense T1-depth-guided check of capture ``j`` against capture ``i`` (same size grey
     images, T1 z-depth renders ``depth_j, depth_i`` at the refined poses, intrinsics ``K``
     of that size). Returns ``ncc (H, W) float32`` (NaN where there is no vote: outside
     image i, occluded in T1 from i, textureless, sky, or -- with the T1 ``normal_j (H, W, 3)``
     render -- a surface seen at a grazing angle from either capture, whose foreshortening
-    defeats a small window) and ``valid (H, W) bool``.
+    defeats a small window) and ``valid (H, W) bool``. ``hidden (H, W) bool``: pixels whose
+    T1 point new structure hides from capture ``i`` (no vote either: image i shows the new
+    structure there, and the pixel of ``j`` would read as changed).
 
     ``depth_tolerance_m``: the refined absolute pose is uncertain by about a metre (over
     flat ground the alignment leaves height and scale about the ground weakly fixed), and
@@ -354,6 +356,8 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
     z, mx, my, inside = project(depth_j)
     zi = cv2.remap(di, mx, my, cv2.INTER_NEAREST)
     visible = inside & (np.abs(zi - z) < visibility_m + 0.01 * np.abs(z))
+    if hidden is not None:
+        visible &= ~hidden
     if normal_j is not None:
         X = backproject(depth_j, K, pose_j)
         nj = normal_j.astype(np.float32)

@@ -27,9 +27,10 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes
-from perception.extract import BuildingObjects, ChangeCluster, GroundModel, ViewRecord, extract_changes
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, ViewRecord, extract_changes,
+                               new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
-from perception.geometry import Pose, photo_consistency, ray_range_compare, two_view
+from perception.geometry import Pose, backproject, photo_consistency, ray_range_compare, two_view
 
 __all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
 
@@ -125,6 +126,8 @@ class ChangePerception:
         self.K_s = intrinsics_matrix(self.cam_s)
         self.history = int(history)
         self.frames: list[_Frame] = []
+        # new structure found so far (extract.Occluder): it hides T1 from later views too
+        self.occluders: list = []
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
 
@@ -177,6 +180,32 @@ class ChangePerception:
             if len(out) >= p.pair_partners:
                 break
         return out
+
+    def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
+        """``f(centre) -> (h, w) bool`` or None: the pixels whose T1 point the known new
+        structure (``self.occluders`` near this view) hides from a camera at ``centre``,
+        except the points it stands on (its own change)."""
+        if not self.params.new_structure_occludes or not self.occluders:
+            return None
+        X = backproject(depth, self.K_s, pose)
+        ok = np.isfinite(X).all(axis=-1)
+        reach = 2.0 * max(float(pose.position[2] - self._lo[2]), 50.0)
+        near = [o for o in self.occluders
+                if np.linalg.norm(np.clip(pose.position[:2], o.lo[:2], o.hi[:2]) - pose.position[:2]) < reach]
+        if not near or not ok.any():
+            return None
+        idx = np.flatnonzero(ok.ravel())
+        P = X.reshape(-1, 3)[idx]
+        can = [~o.under(P) for o in near]
+
+        def hidden(centre: np.ndarray) -> np.ndarray:
+            out = np.zeros(depth.size, bool)
+            for o, c in zip(near, can):
+                sel = np.flatnonzero(c)
+                out[idx[sel[o.hides(centre, P[sel])]]] = True
+            return out.reshape(depth.shape)
+
+        return hidden
 
     # ------------------------------------------------------------------ main
     def process(self, frame: FrameInput) -> FrameResult:
@@ -232,6 +261,7 @@ class ChangePerception:
         t0 = time.perf_counter()
         changed_pts, changed_sign, changed_uv, same_pts = [], [], [], []
         votes = []
+        hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
         for fr, tv in pairs:
             if not tv.aligned:
                 continue
@@ -252,7 +282,8 @@ class ChangePerception:
             partner = Pose(pose.position + Rr @ (A.position - B.position), Rr @ A.rotation)
             ncc, _ = photo_consistency(gray, fr.gray, r1.depth, fr.record.depth, self.K_s, pose, partner,
                                        window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal,
-                                       depth_tolerance_m=p.dense_depth_tolerance_m)
+                                       depth_tolerance_m=p.dense_depth_tolerance_m,
+                                       hidden=hidden_from(partner.position) if hidden_from is not None else None)
             votes.append(ncc)
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
@@ -299,7 +330,7 @@ class ChangePerception:
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]
-        clusters = extract_changes(recent, self.ground, p, buildings=self.buildings)
+        clusters = extract_changes(recent, self.ground, p, buildings=self.buildings, occluders=self.occluders)
         # the fused mask also holds the silhouettes of the 3D change clusters (from the
         # latest views): textureless roofs and parts no partner overlapped
         if clusters and p.cluster_silhouettes:
@@ -310,6 +341,8 @@ class ChangePerception:
         timings["extraction"] += time.perf_counter() - t0
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))
+        if p.new_structure_occludes:
+            self.occluders = remember_occluders(self.occluders, new_structure_occluders(clusters, p.min_roof_points))
         if len(self.frames) > self.history:
             self.frames.pop(0)
         timings["total"] = time.perf_counter() - t_start

@@ -63,6 +63,10 @@ class Target:
     def centroid(self) -> np.ndarray:
         return self.points.mean(axis=0)
 
+    def properties(self) -> dict:
+        """What the result folder keeps of the target beside its hull (changes.geojson)."""
+        return {"kind": self.kind, "target_id": int(self.id), "support": int(self.support), "updates": int(self.updates)}
+
 
 def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """``(vertices (M, 3), faces (K, 3) outward, volume)``; degenerate sets give a thin

@@ -9,7 +9,7 @@ import pytest
 
 from perception.config import DetectionParams
 from perception.detect import hull_silhouettes
-from perception.extract import BuildingObjects, GroundModel, ViewRecord, extract_changes, roof_plane_points
+from perception.extract import BuildingObjects, GroundModel, Occluder, ViewRecord, extract_changes, roof_plane_points
 from perception.geometry import Pose
 from perception.render import Renderer
 from perception_scenes import box_corners, box_mesh
@@ -23,10 +23,10 @@ POSES = [(x, y, heading, tilt) for (x, y) in [(0.0, 0.0), (-35.0, 10.0), (35.0, 
          for heading, tilt in [(0.0, 0.0), (90.0 if x <= 0 else 270.0, 30.0)]]
 
 
-def _views(t1, masks_of, t2_changed=None, t2_same=None):
+def _views(t1, masks_of, t2_changed=None, t2_same=None, poses=POSES):
     r = Renderer(t1, lighting="none")
     out = []
-    for i, (x, y, heading, tilt) in enumerate(POSES):
+    for i, (x, y, heading, tilt) in enumerate(poses):
         pos = np.array([x, y, 120.0])
         rot = rotation_from_heading_tilt(heading, tilt)[0]
         res = r.render(CAM, pos, rot, with_rgb=False)
@@ -181,3 +181,43 @@ def test_points_seen_under_the_roof_plane_carve_it():
     assert (carved[:, 0] > 12.0).sum() <= 0.05 * (phantom[:, 0] > 12.0).sum()
     on_roof = lambda p: ((np.abs(p[:, 0]) < 9) & (np.abs(p[:, 1]) < 9)).sum()  # noqa: E731
     assert on_roof(carved) >= 0.95 * on_roof(phantom) > 100  # the roof itself is kept
+
+
+def test_occluder_hides_only_segments_through_it():
+    occ = Occluder.from_points(box_corners(0, 0, 10, 10, 50), grow_m=0.0)
+    cam = np.array([-40.0, 0.0, 120.0])
+    X = np.array([[30.0, 0.0, 10.0],     # behind the tower seen from the camera
+                  [30.0, 40.0, 10.0],    # beside it
+                  [-20.0, 0.0, 10.0],    # in front of it
+                  [-5.0, 0.0, 20.0]])    # on the wall facing the camera (the last metre)
+    assert occ.hides(cam, X).tolist() == [True, False, False, False]
+    assert occ.under(X).tolist() == [False, False, False, True]
+
+
+def test_new_structure_hides_a_neighbour_roof_without_removing_it():
+    # T2 adds a 70 m tower west of an unchanged 15 m building B; from the cameras west of
+    # the tower its silhouette covers B's roof, which T1 shows there
+    t1 = box_mesh([(30.0, 0.0, 20.0, 20.0, 15.0)])
+    tower = box_corners(0, 0, 12, 12, 70)
+    poses = [(x, y, heading, tilt) for x in (-45.0, -30.0) for y in (-4.0, 4.0) for heading, tilt in [(90.0, 30.0), (0.0, 0.0)]]
+    views = _views(t1, _silhouette(tower), t2_changed=_roof_grid(-5, 5, -5, 5, 70.0), poses=poses)
+    ground = GroundModel(t1)
+    blind = extract_changes(views, ground, DetectionParams(min_cluster_points=10, new_structure_occludes=False))
+    assert any(c.kind == "removed" and c.points[:, 0].min() > 15 for c in blind)  # B 'removed' without the rule
+    clusters = extract_changes(views, ground, DetectionParams(min_cluster_points=10))
+    assert [c.kind for c in clusters] == ["added"]
+    assert clusters[0].points[:, 0].max() < 10  # the tower only
+
+
+def test_extension_against_a_taller_wall_completes_the_building():
+    # T1: a 40 m building; T2 adds a 30 m annex against its north wall, whose roof points
+    # stop 3.5 m short of the wall (the wall hides that strip from the views south of it)
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 40.0), (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)])
+    annex = box_corners(0.0, 16.0, 16.0, 12.0, 30.0)
+    views = _views(t1, _silhouette(annex), t2_changed=_roof_grid(-7, 7, 13.5, 21, 30.0, 1.5))
+    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10, roof_extent=False),
+                               buildings=BuildingObjects(t1))
+    new = [c for c in clusters if c.kind == "added"]
+    assert len(new) == 1 and new[0].evidence["completed"]
+    lo, hi = new[0].points.min(0), new[0].points.max(0)
+    assert lo[1] < -9 and hi[2] > 39  # the whole old building is in the change volume

@@ -141,6 +141,24 @@ def test_generation_is_deterministic(tmp_path):
     assert load_bundle(d).t2.n_faces != ba.t2.n_faces or not np.array_equal(load_bundle(d).t2.vertices, ba.t2.vertices)
 
 
+def test_each_excavation_has_its_own_pit_and_hull(tmp_path):
+    # ten changes cycle through the five kinds twice: two excavations on two lots (the
+    # generator once kept one pit, so both ground truths named the last one)
+    from mission.world.synth import synth_bundle
+    from planning.prior_path import ground_below
+
+    root = synth_bundle(tmp_path / "c", size=200.0, n_changes=10, seed=0, texture_px=64, quiet=True)
+    dug = {c["id"] for c in yaml.safe_load((root / "scene.yaml").read_text())["changes"] if c["what"] == "excavated"}
+    b = load_bundle(root)
+    pits = [c for c in b.changes if c.id in dug]
+    assert len(pits) == 2
+    (lo0, hi0), (lo1, hi1) = [(c.vertices.min(0), c.vertices.max(0)) for c in pits]
+    assert np.any(lo0[:2] > hi1[:2]) or np.any(lo1[:2] > hi0[:2])  # disjoint in plan
+    for c in pits:
+        xy = c.vertices[:, :2].mean(axis=0)[None]
+        assert ground_below(b.t1, xy)[0] - ground_below(b.t2, xy)[0] > 3.0  # dug in T2
+
+
 def test_bad_arguments_are_clear_errors(tmp_path):
     from mission.world.synth import footprints_bundle, synth_bundle
 

@@ -168,7 +168,7 @@ class Layout:
     buildings: list[Building] = field(default_factory=list)
     trees: list[tuple[float, float, float, float]] = field(default_factory=list)  # x, y, radius, height
     parking: list[np.ndarray] = field(default_factory=list)
-    pit: np.ndarray | None = None  # x0 y0 x1 y1 of the excavation (T2)
+    pits: list[np.ndarray] = field(default_factory=list)  # x0 y0 x1 y1 of each excavation (T2)
     pit_depth: float = 5.0
 
     def river_y(self, x: np.ndarray) -> np.ndarray:
@@ -177,12 +177,12 @@ class Layout:
 
 
 class Terrain:
-    """Height ``z(x, y)``: a gentle relief minus the river bed (and the pit in T2)."""
+    """Height ``z(x, y)``: a gentle relief minus the river bed (and the pits in T2)."""
 
     def __init__(self, layout: Layout, rng: np.random.Generator):
         self.layout = layout
         self.relief = Field2(rng, (180.0, 420.0), waves=6)
-        self.pit: np.ndarray | None = None
+        self.pits: list[np.ndarray] = []
 
     def base(self, xy: np.ndarray) -> np.ndarray:
         return 0.8 * self.relief(xy)
@@ -196,11 +196,11 @@ class Terrain:
         return 4.0 * np.clip((w + 6.0 - d) / 6.0, 0.0, 1.0) ** 1.5
 
     def pit_depth(self, xy: np.ndarray) -> np.ndarray:
-        if self.pit is None:
-            return np.zeros(len(xy))
-        x0, y0, x1, y1 = self.pit
-        inside = np.minimum.reduce([xy[:, 0] - x0, x1 - xy[:, 0], xy[:, 1] - y0, y1 - xy[:, 1]])
-        return self.layout.pit_depth * np.clip(inside / 5.0, 0.0, 1.0)
+        out = np.zeros(len(xy))
+        for x0, y0, x1, y1 in self.pits:
+            inside = np.minimum.reduce([xy[:, 0] - x0, x1 - xy[:, 0], xy[:, 1] - y0, y1 - xy[:, 1]])
+            out = np.maximum(out, self.layout.pit_depth * np.clip(inside / 5.0, 0.0, 1.0))
+        return out
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
@@ -372,6 +372,7 @@ class Change:
     what: str  # added | removed | raised | extended | excavated
     building: int | None
     hull: tuple[np.ndarray, np.ndarray] | None = None
+    pit: np.ndarray | None = None  # an excavation's x0 y0 x1 y1
 
 
 def _annex_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray | None:
@@ -458,10 +459,10 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
                     lay.lots[li] = (lot, "site")
                     x0, y0, x1, y1 = lot
                     m = 4.0
-                    lay.pit = np.array([x0 + m, y0 + m, x1 - m, y1 - m])
+                    lay.pits.append(np.array([x0 + m, y0 + m, x1 - m, y1 - m]))
                     lay.parking = [p for p in lay.parking if not np.allclose(p, lot)]
                     lay.trees = [t for t in lay.trees if not (x0 - 3 < t[0] < x1 + 3 and y0 - 3 < t[1] < y1 + 3)]
-                    changes.append(Change(cid, "removed", "excavated", None))
+                    changes.append(Change(cid, "removed", "excavated", None, pit=lay.pits[-1]))
                     continue
         if what == "raised":
             b = pick(lambda b: b.roof == "flat" and b.storeys < 25)
@@ -985,7 +986,7 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     (out / "changes").mkdir(parents=True, exist_ok=True)
     terrain1 = Terrain(lay, np.random.default_rng([seed, 1]))
     terrain2 = Terrain(lay, np.random.default_rng([seed, 1]))
-    terrain2.pit = lay.pit
+    terrain2.pits = list(lay.pits)
     t1_b = lay.buildings
 
     def common(terrain, detailed, buildings, veh_seed, growth):
@@ -1024,7 +1025,7 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
         if ch.what == "excavated":
             # the dug volume: between the T1 and the T2 terrain where they differ (its
             # sides slope over 5 m, so its hull is a frustum, not the pit's bounding box)
-            x0, y0, x1, y1 = lay.pit
+            x0, y0, x1, y1 = ch.pit
             gx, gy = np.meshgrid(np.linspace(x0, x1, 61), np.linspace(y0, y1, 61))
             xy = np.column_stack([gx.ravel(), gy.ravel()])
             z1, z2 = terrain1(xy), terrain2(xy)
