@@ -1021,7 +1021,8 @@ class MissionController:
         targets = t.done + ([t.current] if t.current is not None else []) + t.queue
         from perception.track import final_targets
 
-        return final_targets(targets, self.cfg.perception.min_change_volume_m3)
+        return final_targets(targets, self.cfg.perception.min_change_volume_m3,
+                             min_width_m=self.cfg.perception.min_change_width_m)
 
     def _write_hulls(self):
         targets = self._targets()

@@ -138,11 +138,25 @@ def containment(a: np.ndarray, b: np.ndarray, max_cells: int = 60_000) -> float:
     return float(np.count_nonzero(ia & _inside(g, b)) / n) if n else 0.0
 
 
-def final_targets(targets: list[Target], min_volume_m3: float, contained: float = 0.5) -> list[Target]:
+def plan_width(points: np.ndarray) -> float:
+    """Short side (m) of the minimum-area rectangle around ``points (N, 3)`` in plan."""
+    import cv2
+
+    if len(points) < 3:
+        return 0.0
+    (_, _), (w, h), _ = cv2.minAreaRect(np.asarray(points)[:, :2].astype(np.float32))
+    return float(min(w, h))
+
+
+def final_targets(targets: list[Target], min_volume_m3: float, contained: float = 0.5,
+                  min_width_m: float = 0.0) -> list[Target]:
     """The change areas a flight reports (the result folder's hulls): those of at least
-    ``min_volume_m3``, without one that lies mostly (``contained``) inside a larger one
-    (a second track of the same change, started before the first was explored). Order kept."""
-    keep = [t for t in targets if t.volume >= min_volume_m3]
+    ``min_volume_m3`` and ``min_width_m`` wide in plan (a sliver is a facade's mask strip
+    back-projected, not a building: measured over seven flights, 11 of 40 false hulls were
+    under 4 m wide, no true one under 10 m), without one that lies mostly (``contained``)
+    inside a larger one (a second track of the same change, started before the first was
+    explored). Order kept."""
+    keep = [t for t in targets if t.volume >= min_volume_m3 and (min_width_m <= 0 or plan_width(t.hull_vertices) >= min_width_m)]
     by_size = sorted(keep, key=lambda t: -t.volume)
     drop: set[int] = set()
     for i, t in enumerate(by_size):

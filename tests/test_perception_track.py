@@ -127,6 +127,13 @@ def test_final_targets_drop_small_and_contained_duplicates():
     assert containment(inside.points, big.points) > 0.95 and containment(big.points, inside.points) < 0.3
     kept = final_targets([inside, big, beside, straddle, tiny], min_volume_m3=100.0)
     assert [t.id for t in kept] == [1, 3, 4]  # order kept; the contained and the tiny one go
+    # a facade sliver: 20 m long, 18 m tall, 1 m thick (a 45-degree one too), 360 m^3
+    sliver = target([60, 0, 0], [80, 1, 18], 6)
+    turned = target([0, 0, 0], [20, 1, 18], 7)
+    turned.hull_vertices = turned.hull_vertices @ np.array([[0.7071, 0.7071, 0], [-0.7071, 0.7071, 0], [0, 0, 1]])
+    kept = final_targets([big, sliver, turned], min_volume_m3=100.0, min_width_m=4.0)
+    assert [t.id for t in kept] == [1]
+    assert [t.id for t in final_targets([big, sliver], min_volume_m3=100.0)] == [1, 6]  # off by default
 
 
 def test_an_explored_partial_track_is_replaced_by_a_view_that_contains_it():
