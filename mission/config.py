@@ -89,6 +89,8 @@ class PerceptionConfig(StrictModel):
     roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
+    attitude_sigma_deg: float = Field(0.5, gt=0, description="reported camera attitude error (1 sigma); an alignment "
+                                                             "turning a camera more than 4 sigma from it is rejected")
     new_structure_occludes: bool = Field(True, description="T1 points that detected new structure hides from a view "
                                                            "get no vote from that view")
     jpeg_quality: int = Field(90, ge=10, le=100, description="JPEG quality of frames on the bus and on disk")

@@ -36,6 +36,9 @@ class DetectionParams:
     min_inliers: int = 60
     gnss_sigma_m: float = 1.0
     """weak prior on camera centres in the scaled point-to-plane alignment"""
+    attitude_sigma_deg: float = 0.5
+    """reported camera attitude error (1 sigma): the alignment's attitude prior, and an
+    alignment turning a camera more than 4 sigma from it is rejected"""
     icp_iterations: int = 15
     icp_fit_m: float = 1.0
     icp_min_fit_fraction: float = 0.6

@@ -240,25 +240,8 @@ class BuildingObjects:
         self.points, self.group = pts, grp
         self.tree = cKDTree(self.points)
 
-    def _abutting(self, new_structure: np.ndarray, attach_m: float, min_points: int = 3) -> set[int]:
-        """Objects whose wall rises beside new structure: at least ``min_points`` new
-        points have a point of the object within ``attach_m`` in plan at or above their
-        height (an extension against a taller building; its roof points stop short of
-        the wall, where the wall hides the roof from the views on the other side)."""
-        from scipy.spatial import cKDTree
-
-        if getattr(self, "_xy_tree", None) is None:
-            self._xy_tree = cKDTree(self.points[:, :2])
-        counts: dict[int, int] = {}
-        for p, near in zip(new_structure, self._xy_tree.query_ball_point(new_structure[:, :2], attach_m)):
-            if near:
-                near = np.asarray(near)
-                for g in np.unique(self.group[near[self.points[near, 2] >= p[2] - 1.0]]):
-                    counts[int(g)] = counts.get(int(g), 0) + 1
-        return {g for g, c in counts.items() if c >= min_points}
-
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
-                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3, attach_m: float = 4.0) -> list[int]:
+                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
         that the change involves as a whole: either new structure (``new_structure``,
         T2 points above T1: an extension or a raise) touches it with 5 points, or the
@@ -267,15 +250,14 @@ class BuildingObjects:
         raised building's old roof
         is inside every view's mask, while a mask that spills from a change onto a
         neighbour's facade touches the neighbour without reaching its roof (measured on
-        the demo scene: the facade beside a removed building). New structure abutting an
-        object's wall within ``attach_m`` in plan (``_abutting``) involves it too."""
+        the demo scene: the facade beside a removed building)."""
         from scipy.spatial import cKDTree
 
         if self.tree is None or not len(cluster):
             return []
         d, idx = self.tree.query(cluster, k=1, distance_upper_bound=contact_m)
         hit = np.isfinite(d)
-        if not hit.any() and (new_structure is None or not len(new_structure)):
+        if not hit.any():
             return []
         g, n = np.unique(self.group[idx[hit]], return_counts=True)
         new_hit = set()
@@ -283,10 +265,9 @@ class BuildingObjects:
             dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
             gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
             new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
-            new_hit |= self._abutting(new_structure, attach_m)
-        out = sorted(new_hit - {int(a) for a in g})  # abutting new structure, not within contact
+        out = []
         for a, c in zip(g, n):
-            if c < max(5, min_fraction * len(cluster)) and int(a) not in new_hit:
+            if c < max(5, min_fraction * len(cluster)):
                 continue
             if int(a) not in new_hit:
                 pts = self.points_of(int(a))
@@ -622,7 +603,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         full = np.concatenate([Q, down]) if len(down) else Q
         completed: list[int] = []
         if buildings is not None and params.complete_buildings:
-            completed = buildings.touching(full, new_structure=Q[Qs == 1])  # triangulated + roof plane
+            completed = buildings.touching(full, new_structure=new)
             if completed:
                 full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
         vol = hull_volume(full)

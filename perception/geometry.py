@@ -211,6 +211,11 @@ def align_to_mesh(scene, local_points: np.ndarray, local_centres: np.ndarray, gn
     return S, stats
 
 
+def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle (deg) of the rotation between rotation matrices ``A`` and ``B``."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1.0) / 2.0, -1.0, 1.0))))
+
+
 def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: Pose, scene,
              gnss_sigma_m: tuple[float, float] = (1.0, 1.0), icp_iterations: int = 15, fit_m: float = 1.0,
              min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5) -> TwoView:
@@ -247,7 +252,13 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
     S, stats = align_to_mesh(scene, X, centres_local, gnss, init, gnss_sigma_m=1.0, iterations=icp_iterations,
                              fit_m=fit_m, weights_gnss=1.0 / sig ** 2, local_rotations=np.stack([np.eye(3), R.T]),
                              reported_rotations=np.stack([pose1.rotation, pose2.rotation]), attitude_sigma_deg=attitude_sigma_deg)
-    aligned = stats["fitness"] >= min_fit
+    # an alignment that turns a camera far from its reported attitude has locked onto the
+    # wrong surface (measured on two city flights: of the 78 refined attitudes more than
+    # 4 sigma = 2 deg from the reported one, 65 were over 1 deg off the truth; a 2.6 deg
+    # one flagged whole roofs and a tower's facade as changed)
+    dev = max(_angle_deg(S.R, pose1.rotation), _angle_deg(S.R @ R.T, pose2.rotation))
+    stats["attitude_change_deg"] = dev
+    aligned = stats["fitness"] >= min_fit and dev <= 4.0 * attitude_sigma_deg
     if not aligned:
         S = init
     P = S.apply(X)

@@ -183,8 +183,8 @@ class ChangePerception:
 
     def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
         """``f(centre) -> (h, w) bool`` or None: the pixels whose T1 point the known new
-        structure (``self.occluders`` near this view) hides from a camera at ``centre``,
-        except the points it stands on (its own change)."""
+        structure (``self.occluders`` near this view) hides from a camera at ``centre`` but
+        not from this view, except the points it stands on (its own change)."""
         if not self.params.new_structure_occludes or not self.occluders:
             return None
         X = backproject(depth, self.K_s, pose)
@@ -196,7 +196,9 @@ class ChangePerception:
             return None
         idx = np.flatnonzero(ok.ravel())
         P = X.reshape(-1, 3)[idx]
-        can = [~o.under(P) for o in near]
+        # a pixel whose own ray runs through the new structure shows it: a change pixel,
+        # whatever the partner sees (only T1 points this view itself sees are exempted)
+        can = [~o.under(P) & ~o.hides(pose.position, P) for o in near]
 
         def hidden(centre: np.ndarray) -> np.ndarray:
             out = np.zeros(depth.size, bool)
@@ -236,7 +238,7 @@ class ChangePerception:
                 tv = two_view(pts_a, pts_b, self.K, fr.pose, reported,
                               self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
                               icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
-                              min_inliers=p.min_inliers)
+                              min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg)
             except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
                 stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
                 timings["geometry"] += time.perf_counter() - t0

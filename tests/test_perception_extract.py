@@ -207,17 +207,3 @@ def test_new_structure_hides_a_neighbour_roof_without_removing_it():
     clusters = extract_changes(views, ground, DetectionParams(min_cluster_points=10))
     assert [c.kind for c in clusters] == ["added"]
     assert clusters[0].points[:, 0].max() < 10  # the tower only
-
-
-def test_extension_against_a_taller_wall_completes_the_building():
-    # T1: a 40 m building; T2 adds a 30 m annex against its north wall, whose roof points
-    # stop 3.5 m short of the wall (the wall hides that strip from the views south of it)
-    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 40.0), (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)])
-    annex = box_corners(0.0, 16.0, 16.0, 12.0, 30.0)
-    views = _views(t1, _silhouette(annex), t2_changed=_roof_grid(-7, 7, 13.5, 21, 30.0, 1.5))
-    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10, roof_extent=False),
-                               buildings=BuildingObjects(t1))
-    new = [c for c in clusters if c.kind == "added"]
-    assert len(new) == 1 and new[0].evidence["completed"]
-    lo, hi = new[0].points.min(0), new[0].points.max(0)
-    assert lo[1] < -9 and hi[2] > 39  # the whole old building is in the change volume

@@ -9,7 +9,7 @@ import numpy as np
 from perception.detect import appearance_mask
 from perception.features import Features
 from perception.geometry import (Pose, Similarity, align_to_mesh, photo_consistency, ray_range_compare,
-                                 relative_pose, triangulate)
+                                 relative_pose, triangulate, two_view)
 from perception.render import Renderer
 from planning.config import CameraConfig
 from planning.view import intrinsics_matrix, rotation_from_heading_tilt
@@ -75,6 +75,28 @@ def test_scaled_alignment_fixes_scale_shift_and_tilt_with_a_gnss_prior():
     q = init.apply(local)
     d, _ = ray_range_compare(scene, q, init.t, mesh.face_labels)
     assert np.median(np.abs(d)) > 2.0
+
+
+def test_two_view_rejects_an_alignment_far_from_the_reported_attitude():
+    mesh = box_mesh([(0, 0, 20, 20, 30), (-30, 25, 16, 12, 20), (30, -30, 14, 14, 12)], size=160)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-10.0, 0, 80]), R), Pose(np.array([10.0, 3, 80]), R)
+    X = _visible_points(mesh, a, stride=6)
+    x1, x2 = _px(X, a), _px(X, b)
+    inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    x1, x2 = x1[inside], x2[inside]
+    tilt = cv2.Rodrigues(np.radians([3.0, 0.0, 0.0]).reshape(3, 1))[0]  # the attitude reported 3 deg off
+    ra, rb = Pose(a.position, tilt @ a.rotation), Pose(b.position, tilt @ b.rotation)
+
+    def dev(A, B):
+        return np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+
+    loose = two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), attitude_sigma_deg=2.0)
+    assert loose.aligned and dev(loose.poses[0].rotation, a.rotation) < 0.5  # the points fix the attitude
+    tight = two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), attitude_sigma_deg=0.5)
+    # a 0.5 deg sigma allows 2 deg: the correction it would need is refused, never applied
+    assert tight.stats["attitude_change_deg"] > 2.0 and not tight.aligned
+    assert dev(tight.poses[0].rotation, ra.rotation) < 0.5
 
 
 def test_ray_range_compare_signs_added_and_removed():
