@@ -35,7 +35,7 @@ T^t is the convex hull of P^t (scipy ``ConvexHull``), faces oriented outward.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -243,6 +243,12 @@ class TargetTracker:
             new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
                              max(t.support, _support(c)))
             new.history = t.history + [f"union iou={iou:.2f}"]
+        elif c.volume < 0.5 * t.volume and _support(c) < t.support:
+            # a partial view (less than half the volume on less evidence) does not replace a
+            # fuller reconstruction of the same area: the rule's 'newest is best' holds for
+            # views of the whole area, not for the edge of the footprint (measured on two
+            # demo flights: the added building's hull ended at a third of its volume)
+            new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"])
         else:
             new = self._make(c.points, c.kind, t.id, _support(c))
             new.history = t.history + [f"replace iou={iou:.2f}"]

@@ -185,3 +185,19 @@ def test_an_explored_area_is_not_refined_from_far_low_views():
     assert tr.done[0].points[:, 1].max() < 21  # kept, and absorbed (not queued)
     tr.update([strip], OVER)  # the same cluster seen from above refines it
     assert tr.done[0].points[:, 1].max() > 30
+
+
+def test_a_partial_view_on_less_evidence_does_not_replace_the_current_target():
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    whole = ChangeCluster(box_points([0, 0, 0], [20, 20, 15]), "added", evidence={"points": 500})
+    whole.volume = 20 * 20 * 15
+    tr.update([whole], OVER)
+    # the footprint's edge sees a third of it (IoU ~0.3 >= phi) on fewer points: kept
+    edge = ChangeCluster(box_points([0, 0, 0], [20, 7, 15], seed=2), "added", evidence={"points": 200})
+    edge.volume = 20 * 7 * 15
+    t = tr.update([edge], OVER)
+    assert t.points[:, 1].max() > 19 and "keep" in t.history[-1] and t.updates == 2
+    # the same partial extent on more evidence is the newer reconstruction: it replaces
+    edge.evidence = {"points": 800}
+    t = tr.update([edge], OVER)
+    assert t.points[:, 1].max() < 8 and "replace" in t.history[-1]
