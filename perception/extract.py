@@ -15,7 +15,8 @@ Revisit replaces DUSt3R with the known geometry:
    ``refute_m`` is still there (a view's occlusion artefact or a mask's spill).
 2. Consistency across views (space carving over voxels of ``voxel_m``): a voxel is kept
    when, of the views that see it (inside the image, not hidden behind T1), at least
-   ``min_view_support`` vote and at least 60 % of the votes fall inside the masks.
+   ``min_view_support`` vote and at least 60 % of the votes fall inside the masks; a T1
+   point hidden from a view by detected new structure (``Occluder``) gets no vote from it.
 3. DBSCAN (open3d, ``cluster_eps_m``); clusters closer than ``merge_distance_m`` or
    stacked in plan view are merged. A cluster with new structure takes the masks' extent
    at its roof height (``roof_plane_points``, checked by the same consistency): sparse
@@ -260,12 +261,12 @@ class BuildingObjects:
         if not hit.any():
             return []
         g, n = np.unique(self.group[idx[hit]], return_counts=True)
+        out = []
         new_hit = set()
         if new_structure is not None and len(new_structure):
             dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
             gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
             new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
-        out = []
         for a, c in zip(g, n):
             if c < max(5, min_fraction * len(cluster)):
                 continue
@@ -522,7 +523,6 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
     # T2 refutes T1: a T1 surface point in a mask with a triangulated T2 point that agrees
     # with T1 next to it is still there (a view's occlusion artefact, not a removal)
     same = [rec.t2_same for rec in views if len(rec.t2_same)]
-    same_pts = np.concatenate(same) if same else None
     if same and (S == 0).any():
         d, _ = cKDTree(np.concatenate(same)).query(P, k=1, distance_upper_bound=params.refute_m)
         keep = ~((S == 0) & np.isfinite(d))
@@ -584,12 +584,6 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         # uncovered ground at ground level carries no volume; outside the old structure
         # (mask and triangulation noise) it only widens the hull
         flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
-        n_uncovered = int((Qs == 2).sum())  # T2 points seen through the T1 surface (before the drop)
-        S0 = Q[Qs == 0]
-        n_same_near = 0
-        if len(S0) and same_pts is not None:
-            dd, _ = cKDTree(S0).query(same_pts, k=1, distance_upper_bound=3.0)
-            n_same_near = int(np.isfinite(dd).sum())
         if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
             Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
@@ -615,7 +609,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             kind = "removed"
         else:
             kind = "mixed"
-        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()), "t2_behind": n_uncovered, "same_near": n_same_near, "s0": int(len(S0)),
+        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
                     "points": int(len(Q)), "completed": completed}
         clusters.append(ChangeCluster(full, kind, vol, evidence))
     return clusters
