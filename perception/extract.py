@@ -155,6 +155,14 @@ def new_structure_occluders(clusters: list["ChangeCluster"], min_points: int) ->
     return out
 
 
+def _plan_overlap(lo_a: np.ndarray, hi_a: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray) -> float:
+    """Overlap of two plan-view bounding boxes as a fraction of the smaller (sides of at
+    least 0.5 m)."""
+    ov = np.maximum(0.0, np.minimum(hi_a[:2], hi_b[:2]) - np.maximum(lo_a[:2], lo_b[:2])).prod()
+    small = min(np.prod(np.maximum(hi_a[:2] - lo_a[:2], 0.5)), np.prod(np.maximum(hi_b[:2] - lo_b[:2], 0.5)))
+    return float(ov / small)
+
+
 def remember_occluders(memory: list[Occluder], found: list[Occluder], max_count: int = 64,
                        overlap: float = 0.5) -> list[Occluder]:
     """``memory`` with ``found`` added: a new occluder replaces the ones whose plan
@@ -164,9 +172,7 @@ def remember_occluders(memory: list[Occluder], found: list[Occluder], max_count:
     for o in found:
         keep = []
         for m in out:
-            ov = np.maximum(0.0, np.minimum(o.hi[:2], m.hi[:2]) - np.maximum(o.lo[:2], m.lo[:2])).prod()
-            small = min(np.prod(np.maximum(o.hi[:2] - o.lo[:2], 0.5)), np.prod(np.maximum(m.hi[:2] - m.lo[:2], 0.5)))
-            if ov < overlap * small:
+            if _plan_overlap(o.lo, o.hi, m.lo, m.hi) < overlap:
                 keep.append(m)
         out = keep + [o]
     return out[-max_count:]
@@ -401,9 +407,7 @@ def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.
             lo_j, hi_j = groups[j].min(0), groups[j].max(0)
             # stacked parts of one change (a raised building: old roof below, new top
             # above) overlap in plan view even when far apart in height
-            ov = np.maximum(0.0, np.minimum(hi_i[:2], hi_j[:2]) - np.maximum(lo_i[:2], lo_j[:2])).prod()
-            ai, aj = np.prod(np.maximum(hi_i[:2] - lo_i[:2], 0.5)), np.prod(np.maximum(hi_j[:2] - lo_j[:2], 0.5))
-            if ov >= overlap * min(ai, aj):
+            if _plan_overlap(lo_i, hi_i, lo_j, hi_j) >= overlap:
                 parent[find(i)] = find(j)
                 continue
             if np.any(lo_i - hi_j > distance) or np.any(lo_j - hi_i > distance):

@@ -27,7 +27,7 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes
-from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, ViewRecord, extract_changes,
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, extract_changes,
                                new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import Pose, backproject, photo_consistency, ray_range_compare, two_view
@@ -127,7 +127,7 @@ class ChangePerception:
         self.history = int(history)
         self.frames: list[_Frame] = []
         # new structure found so far (extract.Occluder): it hides T1 from later views too
-        self.occluders: list = []
+        self.occluders: list[Occluder] = []
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
 
