@@ -156,20 +156,25 @@ def realtime_step(mesh: Mesh, cfg, path) -> None:
                             seed=1, source=SOURCE_REALTIME)
     t1 = time.perf_counter()
     sub = views.subset(np.arange(min(300, len(views))))
-    reps = 5
-    t2 = time.perf_counter()
-    for _ in range(reps):
-        vis_a = visibility_matrix(hull.points, hull.normals, sub, cfg.camera, params, scene)
-    t3 = time.perf_counter()
     near = np.linalg.norm(path.samples.points[:, :2] - c, axis=1) < 150.0
     both = Samples.concat([hull, path.samples.subset(np.flatnonzero(near))])
-    t4 = time.perf_counter()
-    vis_b = visibility_matrix(both.points, both.normals, views, cfg.camera, params, scene)
-    t5 = time.perf_counter()
     print(f"\n== real-time step (target hull 30x30x25 m): {len(hull)} hull samples, {len(views)} candidate views "
-          f"(sampling + views {1000 * (t1 - t0):.0f} ms)")
-    print(f"  delta(300 views x hull samples): {1000 * (t3 - t2) / reps:.1f} ms ({vis_a.nnz} pairs)")
-    print(f"  delta({len(views)} views x {len(both)} hull + prior samples): {1000 * (t5 - t4):.0f} ms ({vis_b.nnz} pairs)")
+          f"(sampling + views {1000 * (t1 - t0):.0f} ms); the online planner uses 'culled'")
+    reps = 5
+    got = {}
+    for method in ("culled", "exact"):
+        visibility_matrix(hull.points[:10], hull.normals[:10], sub, cfg.camera, params, scene, method=method)  # compile
+        t2 = time.perf_counter()
+        for _ in range(reps):
+            vis_a = visibility_matrix(hull.points, hull.normals, sub, cfg.camera, params, scene, method=method)
+        t3 = time.perf_counter()
+        vis_b = visibility_matrix(both.points, both.normals, views, cfg.camera, params, scene, method=method)
+        t4 = time.perf_counter()
+        got[method] = (vis_a, vis_b)
+        print(f"  [{method}] delta(300 views x hull samples): {1000 * (t3 - t2) / reps:.1f} ms ({vis_a.nnz} pairs); "
+              f"delta({len(views)} views x {len(both)} hull + prior samples): {1000 * (t4 - t3):.0f} ms ({vis_b.nnz} pairs)")
+    same = all((got["culled"][k] != got["exact"][k]).nnz == 0 for k in range(2))
+    print(f"  culled and exact matrices identical: {same}")
 
 
 def agreement(a, b) -> dict[str, float]:

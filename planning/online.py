@@ -260,7 +260,7 @@ class OnlinePlanner:
         spread = max(float(np.linalg.norm(self.stop_pos[s][:2] - centre)) for s in missing)
         near = self._near_samples(centre, spread + self.params.max_range)
         si, vi = visibility_pairs(self.samples.points[near], self.samples.normals[near], vs, self.camera,
-                                  self.params, self.scene) if len(near) else (np.zeros(0, int), np.zeros(0, int))
+                                  self.params, self.scene, method="culled") if len(near) else (np.zeros(0, int), np.zeros(0, int))
         so = owner[vi]
         gi = near[si]
         for s in missing:
@@ -285,7 +285,7 @@ class OnlinePlanner:
             spread = max(float(np.linalg.norm(self.stop_pos[s][:2] - centre)) for s in need)
             near = self._coarse[np.asarray(self._coarse_tree.query_ball_point(centre, spread + self.params.max_range), dtype=np.int64)]
             si, vi = visibility_pairs(self.samples.points[near], self.samples.normals[near], vs, self.camera,
-                                      self.params, self.scene) if len(near) else (np.zeros(0, int), np.zeros(0, int))
+                                      self.params, self.scene, method="culled") if len(near) else (np.zeros(0, int), np.zeros(0, int))
             so = owner[vi]
             gi = near[si]
             for s in need:
@@ -334,7 +334,7 @@ class OnlinePlanner:
         near_stops = np.flatnonzero(np.linalg.norm(pos_all[:, :2] - centre, axis=1) <= radius)
         vs, owner = self._stops_viewset(near_stops)
         lifted = samples.points + self.opt.target_offset_m * samples.normals
-        si, vi = visibility_pairs(lifted, samples.normals, vs, self.camera, self.params, self.scene)
+        si, vi = visibility_pairs(lifted, samples.normals, vs, self.camera, self.params, self.scene, method="culled")
         cols = sparse.csr_matrix((np.ones(len(si), np.int64), (owner[vi], si)), shape=(self.n_stops, len(samples)))
         cols.sum_duplicates()
         return cols

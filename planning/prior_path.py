@@ -115,16 +115,27 @@ class PriorPath:
 
 
 def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
-                   constrained: np.ndarray | None = None) -> RemovalResult:
+                   constrained: np.ndarray | None = None, compiled: bool = True) -> RemovalResult:
     """Supplementary B greedy removal on a ``(N samples, U units)`` sparse matrix of observation
     counts (bool or int; a view or a station per column; no duplicate entries) with priors
     ``q (N,)``. ``constrained (N,) bool``: the samples whose coverage is a hard constraint
-    (default: all); the others still count in g (Eqs. 6-7) but may lose their last view."""
+    (default: all); the others still count in g (Eqs. 6-7) but may lose their last view.
+
+    ``compiled`` runs the loop in ``planning.removal_kernel`` (numba; the same result bit for
+    bit, about 2x faster on a 0.8 km^2 city); ``compiled=False`` runs the Python loop below, the
+    reference it is tested against."""
     a = units.tocsc() if sparse.issparse(units) else sparse.csc_matrix(units)
     n, u = a.shape
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (n,):
         raise ValueError(f"q must have one value per sample ({n}), got {q.shape}")
+    if compiled:
+        from planning.removal_kernel import greedy_removal_loop
+
+        hard = np.ones(n, bool) if constrained is None else np.asarray(constrained, bool).reshape(n)
+        state, cover, pops, reverts = greedy_removal_loop(a.indptr.astype(np.int64), a.indices.astype(np.int64),
+                                                          a.data.astype(np.float64), q, hard, float(omega))
+        return RemovalResult(state != 1, cover, int(pops), int(reverts))
     indptr = a.indptr
     indices = a.indices.astype(np.int64)  # gathers with intp indices skip a conversion per pop
     data = a.data.astype(np.float64)

@@ -48,6 +48,7 @@ last 'fast' call for the benchmark).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -233,6 +234,19 @@ def _direction_lut(rots: np.ndarray, bounds: tuple[float, float, float, float], 
     return code.reshape(-1), float(-half), float(1.0 / step), nl
 
 
+@functools.lru_cache(maxsize=16)
+def _padded_direction_lut(rots: bytes, bounds: tuple[float, float, float, float]):
+    """``_direction_lut`` of the ``(K, 3, 3)`` float64 rotations ``rots`` (bytes: a cache key; the
+    online planner asks for the same five rotations at every step) with a border of 255 (not
+    certain) around the table, so that clipped indices need no range test: ``(table, lo, 1 /
+    step, L)``."""
+    code, lo_uv, inv_h, nl = _direction_lut(np.frombuffer(rots, np.float64).reshape(-1, 3, 3), bounds)
+    padded = np.full((nl + 2, nl + 2), 255, np.uint8)
+    padded[1:-1, 1:-1] = code.reshape(nl, nl)
+    padded.setflags(write=False)
+    return padded.reshape(-1), np.float32(lo_uv), np.float32(inv_h), nl
+
+
 def _mask_dtype(k: int):
     """Unsigned integer type holding one bit per view slot (at most 64)."""
     if k > 64:
@@ -286,7 +300,7 @@ def _frustum_bits(rx, ry, rz, rot: np.ndarray, bounds) -> np.ndarray:
 
 def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, camera: CameraConfig,
                     params: VisibilityParams, scene, chunk_pairs: int, cull_rows: bool = False,
-                    defer_occlusion: bool = False, ray_pairs: int = 1_000_000):
+                    defer_occlusion: bool = False, ray_pairs: int = 2_000_000):
     """Generator over chunks: yields ``(gviews, samples (P,), groups (P,), mask (P,))`` -- each
     visible (sample, position) pair and the bit mask (``_mask_dtype``) of the position's K view
     slots that see it; ``gviews (G, K)`` maps slots to view indices (-1 padded). Pairs come in
@@ -327,7 +341,11 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     nrows_g = np.where(outside, 0, iy1 - iy0 + 1)
     seg_g = np.repeat(np.arange(ng), nrows_g)
     seg_y = iy0[seg_g] + (np.arange(len(seg_g)) - np.repeat(np.cumsum(nrows_g) - nrows_g, nrows_g))
-    if cull_rows and len(seg_g):
+    box_b = cell_start[seg_y * ncol + ix0[seg_g]]
+    box_e = cell_start[seg_y * ncol + ix1[seg_g] + 1]
+    # the compiled kernel tests a small problem's box rows faster than the row intervals are cut
+    small = cull_rows and compiled_kernels_available() and int((box_e - box_b).sum()) < SMALL_BOX_PAIRS
+    if cull_rows and len(seg_g) and not small:
         edges = _footprint_edges(views, camera, zlo, zhi, params)
         strip_y0 = lo[1] + seg_y * cell
         iv = _template_row_intervals(vbox, edges, gviews, gpos, seg_g, strip_y0, cell)
@@ -338,8 +356,7 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         seg_b = cell_start[seg_y * ncol + rx0]
         seg_e = np.where(empty, seg_b, cell_start[seg_y * ncol + rx1 + 1])
     else:
-        seg_b = cell_start[seg_y * ncol + ix0[seg_g]]
-        seg_e = cell_start[seg_y * ncol + ix1[seg_g] + 1]
+        seg_b, seg_e = box_b, box_e
     seg_n = seg_e - seg_b
     per_group = np.bincount(seg_g, weights=seg_n, minlength=ng)
 
@@ -366,11 +383,7 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
     gx, gy, gz = (np.ascontiguousarray(gpos[:, i] - o3[i], dtype=np.float32) for i in range(3))
     lut = None
     if cull_rows and k_slots <= 7 and (slot_rot >= 0).all() and (slot_rot == slot_rot[:1]).all():
-        code, lo_uv, inv_h, nl = _direction_lut(urot[slot_rot[0]], bounds)
-        # a border of 255 (not certain) around the table: clipped indices need no range test
-        padded = np.full((nl + 2, nl + 2), 255, np.uint8)
-        padded[1:-1, 1:-1] = code.reshape(nl, nl)
-        lut = (padded.reshape(-1), np.float32(lo_uv), np.float32(inv_h), nl)
+        lut = _padded_direction_lut(np.ascontiguousarray(urot[slot_rot[0]], np.float64).tobytes(), bounds)
     urot = urot.astype(np.float32)
     bits = (np.ones(1, mdt) << np.arange(k_slots).astype(mdt)).astype(mdt)
 
@@ -385,18 +398,72 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
 
     def flush(m: int):
         ps = win["ps"][:m]
+        if compiled:  # the same order and answers, without numpy's temporaries
+            kern = _kernels()
+            o = kern["sort_by_sample"](ps)
+            occ = _cast_occlusions(scene, kern["rays_of"](o, ps, win["pg"], px, py, pz, gx, gy, gz, pts32, off32))
+            return (gviews,) + kern["unoccluded"](occ, o, ps, win["pg"], win["mk"], order_i32)
         o = np.argsort(ps, kind="stable")  # runs of sorted samples, one per position: a cheap merge
         occ = np.empty(m, bool)
         occ[o] = _cast_occlusions(scene, win["rays"][o])
         keep = np.flatnonzero(~occ)
         return gviews, order[ps[keep]], win["pg"][keep], win["mk"][keep]
 
+    compiled = cull_rows and compiled_kernels_available()
+    order_i32 = order.astype(np.int32)
     # chunks of whole groups, about chunk_pairs candidate pairs each
     csum = np.cumsum(per_group)
     cuts = np.searchsorted(csum, np.arange(1, int(csum[-1] // chunk_pairs) + 1) * float(chunk_pairs)) + 1
     starts = np.unique(np.concatenate([[0], np.clip(cuts, 0, ng), [ng]]))
     seg_start_of_group = np.searchsorted(seg_g, np.arange(ng + 1))
+    if compiled:
+        kern = _kernels()
+        lut_arr = lut[0] if lut is not None else np.zeros(0, np.uint8)
+        lo_uv, inv_h, nl = (lut[1], lut[2], lut[3]) if lut is not None else (np.float32(0), np.float32(1), 0)
+        consts = (np.float32(r2), np.float32(1e-12), np.float32(cos_inc), lut_arr, np.float32(lo_uv),
+                  np.float32(inv_h), int(nl), slot_rot.astype(np.int64), np.ascontiguousarray(urot),
+                  np.array(bounds, np.float32), int(k_slots))
+        geo = (seg_start_of_group.astype(np.int64), seg_b.astype(np.int64), seg_e.astype(np.int64),
+               px, py, pz, nx, ny, nz, gx, gy, gz)
+        want = scene is not None and not defer_occlusion
+        win.pop("rays")  # built in sample order at each flush (``rays_of``), not stored per pair
+        seg_n_group = np.rint(per_group).astype(np.int64)
     for a, b in zip(starts[:-1], starts[1:]):
+        if compiled:
+            # each position's pairs are written at its candidate offset in the window, then packed
+            cand = seg_n_group[a:b]
+            tot = int(cand.sum())
+            if tot == 0:
+                continue
+            direct = want
+            base = fill if direct else 0
+            if not direct or base + tot > len(win["ps"]):
+                cap = base + tot if not direct else max(base + tot, int(ray_pairs) + int(chunk_pairs))
+                new_win = {k: np.empty((cap,) + v.shape[1:], v.dtype) for k, v in win.items()}
+                if direct and fill:
+                    for k in win:
+                        new_win[k][:fill] = win[k][:fill]
+                win = new_win if direct else win
+                dst = new_win
+            else:
+                dst = win
+            coff = base + np.cumsum(cand) - cand
+            got = kern["fill"](int(a), int(b), coff, *geo, *consts, dst["ps"], dst["pg"], dst["mk"])
+            end = int(kern["pack"](coff, got, base, dst["ps"], dst["pg"], dst["mk"]))
+            if not direct:
+                if end == base:
+                    continue
+                ps, pg, mask = dst["ps"][:end], dst["pg"][:end], dst["mk"][:end]
+                if defer_occlusion:
+                    yield gpos, ps, pg, mask, order, pts_s, nrm_s
+                else:
+                    yield gviews, order[ps], pg, mask
+                continue
+            fill = end
+            if fill >= ray_pairs:
+                yield flush(fill)
+                fill = 0
+            continue
         s0, s1 = seg_start_of_group[a], seg_start_of_group[b]
         ln = seg_n[s0:s1]
         tot = int(ln.sum())
@@ -507,6 +574,10 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
         yield flush(fill)
 
 
+#: below this many box-footprint candidate pairs the compiled path skips the row intervals (their
+#: numpy set-up costs more than testing the whole boxes); the matrix is the same either way
+SMALL_BOX_PAIRS = 1_000_000
+
 #: ray counts (pairs, probe_rays, undecided_rays, recheck_rays) and stage seconds (t_*) of the
 #: last ``method="fast"`` call: a diagnostic for benchmarks/bench_prior.py only (not thread-safe, never read by the planner)
 PROBE_STATS: dict[str, float] = {}
@@ -542,9 +613,9 @@ def _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, 
     if method == "exact" or scene is None:
         yield from _visible_blocks(points, normals, views, camera, params, scene, chunk_pairs, cull_rows=method != "exact")
         return
-    if method == "culled":
-        yield from _visible_blocks(points, normals, views, camera, params, scene, min(chunk_pairs, 300_000),
-                                   cull_rows=True)
+    if method == "culled":  # numpy's temporaries want cache-sized chunks, the compiled kernel does not
+        chunk = chunk_pairs if compiled_kernels_available() else min(chunk_pairs, 300_000)
+        yield from _visible_blocks(points, normals, views, camera, params, scene, chunk, cull_rows=True)
         return
     probes = probes or ProbeParams()
     if not (probes.spacing > 0 and probes.k >= 1 and probes.min_votes >= 1):
@@ -684,10 +755,11 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     table = _position_groups(views.positions)[1] if len(views) else np.zeros((0, 1), np.int64)
     k = table.shape[1]
     dtype = _mask_dtype(k)
-    rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, dtype)]
+    idx = np.int32 if max(len(pts), len(table)) < 2 ** 31 - 1 else np.int64
+    rows, cols, vals = [np.zeros(0, idx)], [np.zeros(0, idx)], [np.zeros(0, dtype)]
     for _, ps, pg, mask in _blocks(points, normals, views, camera, params, scene, chunk_pairs, method, probes):
-        rows.append(ps)
-        cols.append(pg)
+        rows.append(ps.astype(idx, copy=False))
+        cols.append(pg.astype(idx, copy=False))
         vals.append(mask.astype(dtype, copy=False))
     # blocks arrive in position order: the CSC structure is the pairs themselves
     cols_a = np.concatenate(cols)
@@ -699,16 +771,24 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     if len(seams) and (cols_a[seams] < cols_a[seams - 1]).any():  # not expected; keep it correct anyway
         o = np.argsort(cols_a, kind="stable")
         cols_a, rows_a, vals_a = cols_a[o], rows_a[o], vals_a[o]
-    indptr = np.zeros(len(table) + 1, np.int64)
-    np.cumsum(np.bincount(cols_a, minlength=len(table)), out=indptr[1:])
+    indptr = np.searchsorted(cols_a, np.arange(len(table) + 1)).astype(np.int64)  # cols_a is sorted
     return sparse.csc_matrix((vals_a, rows_a, indptr), shape=(len(pts), len(table))), table
 
 
 def slot_counts(mask: sparse.spmatrix) -> sparse.csc_matrix:
     """Observation counts (popcount of each bit mask entry) with the structure of ``mask``."""
     m = sparse.csc_matrix(mask)
-    bits = np.unpackbits(m.data.astype(np.uint64).view(np.uint8).reshape(-1, 8), axis=1)
-    return sparse.csc_matrix((bits.sum(axis=1).astype(np.int8), m.indices, m.indptr), shape=m.shape)
+    data = np.ascontiguousarray(m.data)
+    if data.dtype.kind != "u":
+        data = data.astype(np.uint64)
+    by = data.view(np.uint8).reshape(len(data), data.dtype.itemsize)
+    counts = _POPCOUNT[by[:, 0]]
+    for b in range(1, by.shape[1]):
+        counts += _POPCOUNT[by[:, b]]
+    return sparse.csc_matrix((counts, m.indices, m.indptr), shape=m.shape)
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.int8)  #: set bits of each byte value
 
 
 def expand_slots(mask: sparse.spmatrix, table: np.ndarray, views: np.ndarray) -> sparse.csr_matrix:
@@ -773,3 +853,20 @@ def pairs_to_matrix(si: np.ndarray, vi: np.ndarray, n_rows: int, n_cols: int, dt
     mat = sparse.csr_matrix((data, (si, vi)), shape=(n_rows, n_cols))
     mat.sum_duplicates()
     return mat.astype(dtype)
+
+
+def compiled_kernels_available() -> bool:
+    """True when numba imports (a core dependency; the numpy path stays as the 'exact' reference)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return False
+    return True
+
+
+def _kernels() -> dict:
+    """The compiled loops (``planning.visibility_kernels``), imported on first use."""
+    from planning import visibility_kernels as k
+
+    return {"fill": k.fill, "pack": k.pack, "sort_by_sample": k.sort_by_sample, "rays_of": k.rays_of,
+            "unoccluded": k.unoccluded}

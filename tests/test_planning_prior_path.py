@@ -199,3 +199,31 @@ def test_improve_removal_on_random_covers_keeps_constrained_samples(seed):
     for j in np.flatnonzero(keep):
         seen = hard & (dense[:, j] > 0)
         assert (cover[seen] == 1).any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compiled_removal_equals_the_python_reference(seed):
+    """planning/removal_kernel.py (numba) keeps the same units, with the same coverage, pops and
+    reverts, as the Python loop of greedy_removal: columns long enough for numpy's pairwise
+    summation to split (> 128 entries), counts 1-5, bool and int matrices, ties in q."""
+    rng = np.random.default_rng(seed)
+    n, u = 4000, 150
+    dense = (rng.random((n, u)) < 0.08) * rng.integers(1, 6, (n, u))
+    q = rng.choice([0.02, 0.05, 0.3], n)
+    hard = (dense > 0).sum(axis=1) >= 3
+    for a in (sparse.csc_matrix(dense), sparse.csc_matrix(dense > 0)):
+        assert np.diff(a.indptr).max() > 300
+        ref = greedy_removal(a, q, 3.0, hard, compiled=False)
+        got = greedy_removal(a, q, 3.0, hard)
+        assert 0 < ref.keep.sum() < u
+        assert np.array_equal(got.keep, ref.keep) and np.array_equal(got.cover, ref.cover)
+        assert (got.pops, got.reverts) == (ref.pops, ref.reverts)
+
+
+def test_pairwise_sum_is_numpys():
+    from planning.removal_kernel import pairwise_sum
+
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 7, 8, 9, 127, 128, 129, 1000, 4099, 70001):
+        a = rng.standard_normal(n) * 10.0 ** rng.integers(-8, 8, n)
+        assert pairwise_sum(a, n) == a.sum()

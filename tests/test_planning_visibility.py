@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy import sparse
 
 from planning.config import CameraConfig
 from planning.scene import Material, Mesh, load_bundle
@@ -161,6 +162,44 @@ def test_culled_matches_exact_with_occlusion(box_bundle):
     assert exact.nnz > 10_000 and (exact != culled).nnz == 0
     with pytest.raises(ValueError, match="method"):
         visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="quick")
+
+
+@pytest.mark.parametrize("small_box_pairs", [0, 10 ** 9])
+def test_compiled_kernel_matches_the_numpy_reference(box_bundle, monkeypatch, small_box_pairs):
+    """'culled' runs the numba loops (planning/visibility_kernels.py): on both footprint paths
+    (row intervals, whole boxes), in small windows, it gives the numpy reference's position
+    masks bit for bit, occlusion included."""
+    from planning import visibility as V
+
+    assert V.compiled_kernels_available()
+    monkeypatch.setattr(V, "SMALL_BOX_PAIRS", small_box_pairs)
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 2.0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0, seed=3)
+    scene = m.raycasting_scene()
+    ref, table = V.position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="exact")
+    blocks = list(V._visible_blocks(s.points, s.normals, v, CAM, VisibilityParams(), scene, 5_000, cull_rows=True,
+                                    ray_pairs=7_000))
+    assert len(blocks) > 5
+    rows = np.concatenate([b[1] for b in blocks])
+    cols = np.concatenate([b[2] for b in blocks])
+    got = sparse.csc_matrix((np.concatenate([b[3] for b in blocks]), (rows, cols)), shape=ref.shape)
+    assert ref.nnz > 20_000 and (got != ref).nnz == 0
+    assert (np.diff(cols) >= 0).all()  # position order, as position_visibility's CSC needs
+    culled, _ = V.position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="culled")
+    assert (culled != ref).nnz == 0 and culled.indices.dtype == np.int32
+
+
+def test_slot_counts_are_popcounts():
+    from planning.visibility import slot_counts
+
+    rng = np.random.default_rng(0)
+    for dt in (np.uint8, np.uint16, np.uint64):
+        vals = rng.integers(1, np.iinfo(dt).max, 500, dtype=dt, endpoint=True)
+        m = sparse.csc_matrix((vals, (rng.integers(0, 40, 500), rng.integers(0, 9, 500))), shape=(40, 9))
+        m.sum_duplicates()
+        want = np.array([bin(int(x)).count("1") for x in m.data])
+        assert (slot_counts(m).data == want).all()
 
 
 @pytest.mark.parametrize("method", ["exact", "culled", "fast"])
