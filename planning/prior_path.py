@@ -68,8 +68,8 @@ from planning.sample import Samples, sample_mesh, sample_triangles
 from planning.scene import Mesh
 from planning.tour import closed_tour
 from planning.view import ViewSet
-from planning.visibility import (METHODS, VisibilityParams, expand_slots, pairs_to_matrix, position_visibility, slot_counts,
-                                 visibility_pairs)
+from planning.visibility import (METHODS, VisibilityParams, expand_slots, position_visibility, slot_counts,
+                                 view_matrix)
 
 
 @dataclass
@@ -147,6 +147,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
     wd = data * w[indices]  # a_ij * omega * q_i, aligned with the column entries
     hard = np.ones(n, bool) if constrained is None else np.asarray(constrained, bool).reshape(n)
     hard_d = hard[indices]  # aligned with the column entries
+    inv = _reciprocal(cover)  # g = sum wd / |V^o| as sum wd * (1 / |V^o|): a product per entry per pop
     heap = list(zip(g0.tolist(), range(u)))
     heapq.heapify(heap)
     state = np.zeros(u, np.int8)  # 0 active, 1 removed, 2 kept for good
@@ -162,7 +163,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
             continue
         idx = indices[lo:hi]
         cj = cover[idx]
-        g_now = float((wd[lo:hi] / cj).sum())  # not np.dot: threaded BLAS stalls on busy cores
+        g_now = float((wd[lo:hi] * inv[idx]).sum())  # not np.dot: threaded BLAS stalls on busy cores
         if g_now > g_stored + 1e-12 * max(1.0, abs(g_stored)):
             heapq.heappush(heap, (g_now, j))
             continue
@@ -172,8 +173,14 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
             reverts += 1
             continue
         cover[idx] = cj - aj
+        inv[idx] = _reciprocal(cover[idx])
         state[j] = 1
     return RemovalResult(state != 1, cover, pops, reverts)
+
+
+def _reciprocal(c: np.ndarray) -> np.ndarray:
+    """1 / c where c > 0, else 0 (a sample no unit sees adds nothing to g)."""
+    return np.divide(1.0, c, out=np.zeros_like(c), where=c > 0)
 
 
 def improve_removal(units: sparse.spmatrix, keep: np.ndarray, g: np.ndarray, constrained: np.ndarray | None = None,
@@ -265,17 +272,10 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
     if len(st) == 0 or int(st.max()) + 1 == n_units:
         # one station per unit (the five-camera rig): a sample's stations are its stored entries,
         # when no column stores a sample twice (checked column by column: the last write wins)
+        from planning.removal_kernel import columns_have_distinct_rows
+
         m = units if sparse.isspmatrix_csc(units) else sparse.csc_matrix(units)
-        stamp = np.zeros(m.shape[0], np.int64)
-        unique = True
-        for j in range(n_units):
-            idx = m.indices[m.indptr[j]:m.indptr[j + 1]]
-            k = np.arange(len(idx))
-            stamp[idx] = k
-            if (stamp[idx] != k).any():
-                unique = False
-                break
-        if unique:
+        if columns_have_distinct_rows(m.indptr.astype(np.int64), m.indices, m.shape[0]):
             return np.bincount(m.indices, minlength=m.shape[0])
     a = sparse.csr_matrix(units, dtype=np.float64)
     a.data[:] = 1.0
@@ -287,7 +287,8 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
 
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
                     rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
-                    tsp_time_limit_s: float = 2.0, min_observers: int = 1, improve: bool = False) -> PriorPath:
+                    tsp_time_limit_s: float = 2.0, min_observers: int = 1, improve: bool = False,
+                    stations_seeing: np.ndarray | None = None) -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
     to units), the local improvement when ``improve`` (step 6), then the tour. ``vis``
@@ -300,7 +301,8 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
                          f"entries for {len(candidates)} views")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    stations_seeing = observing_stations(units, candidates.station, unit_of_view)
+    if stations_seeing is None:
+        stations_seeing = observing_stations(units, candidates.station, unit_of_view)
     constrained = stations_seeing >= max(int(min_observers), 1)
     res = greedy_removal(units, samples.prior, omega, constrained)
     removal_kept = int(res.keep.sum())
@@ -464,18 +466,25 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
         valid = table >= 0
         unit_of_view[table[valid]] = np.nonzero(valid)[0]
     else:
-        si, vi = visibility_pairs(samples.points, samples.normals, candidates, camera, params, scene,
-                                  method=visibility_method)
-        units = pairs_to_matrix(si, vi, len(samples), len(candidates))
+        # the gimbal's unit is a view: the per-view matrix straight from the position masks
+        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene,
+                                          method=visibility_method)
+        units = view_matrix(mask, table, len(candidates))
         unit_of_view = np.arange(len(candidates))
     timings["visibility"] = time.perf_counter() - t
 
+    # one mask entry per (sample, position): where each position is one station, a sample's
+    # observing stations are its mask entries
+    slot_station = candidates.station[np.where(table >= 0, table, table[:, :1])]
+    one_station = bool((slot_station == slot_station[:, :1]).all()) and len(np.unique(slot_station[:, 0])) == len(table)
+    seeing = np.bincount(mask.indices, minlength=len(samples)) if one_station else None
     if home is None:
         home = default_home(mesh)
     stage("removal")
     path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
                            planning.omega, planning.tsp_time_limit_s, planning.min_observers,
-                           bool(getattr(planning, "local_improvement", False)) if improve is None else bool(improve))
+                           bool(getattr(planning, "local_improvement", False)) if improve is None else bool(improve),
+                           stations_seeing=seeing)
     timings.update(path.timings)
     t = time.perf_counter()
     index = path.candidate_index

@@ -1,9 +1,10 @@
 """Compiled loop of the prior path's greedy redundant-view removal (supplementary B, steps 1-5;
 ``planning.prior_path.greedy_removal`` documents the algorithm and keeps the Python reference).
 
-The same lazy heap of (g, unit), the same float64 arithmetic and numpy's pairwise summation for
-g (Eq. 7 over Eq. 6, ``g_j = sum_i a_ij omega q_i / |V^o_i|``), so the kept units and the final
-coverage equal the reference bit for bit. What makes it faster is memory, not arithmetic:
+The same lazy heap of (g, unit), the same float64 arithmetic -- g (Eq. 7 over Eq. 6,
+``g_j = sum_i a_ij omega q_i / |V^o_i|``) as ``sum_i (a_ij omega q_i) * (1 / |V^o_i|)`` with the
+reciprocal kept per sample and refreshed when a removal changes ``|V^o_i|`` -- and numpy's
+pairwise summation, so the kept units and the final coverage equal the reference bit for bit. What makes it faster is memory, not arithmetic:
 samples are renumbered in the order they first appear in the columns (a station's samples lie
 in one footprint, so its gathers of ``|V^o_i|`` touch a few cache lines instead of the whole
 array), and ``|V^o_i|`` -- integer counts -- is held in float32 (exact up to 2^24).
@@ -136,6 +137,9 @@ def greedy_removal_loop(indptr, indices, data, q, hard, omega):
             dat[t] = data[t]
             hard_d[t] = hard_new[idx[t]]
     cover = cover64.astype(np.float32)
+    inv = np.empty(n, np.float64)
+    for i in range(n):
+        inv[i] = 1.0 / cover64[i] if cover64[i] > 0 else 0.0
 
     heap = [(g0[j], j) for j in range(u)]
     heapq.heapify(heap)
@@ -156,7 +160,7 @@ def greedy_removal_loop(indptr, indices, data, q, hard, omega):
             state[j] = 1
             continue
         for t in range(lo, hi):
-            buf[t - lo] = wd[t] / np.float64(cover[idx[t]])
+            buf[t - lo] = wd[t] * inv[idx[t]]
         g_now = pairwise_sum(buf, hi - lo)
         if g_now > g_stored + 1e-12 * max(1.0, abs(g_stored)):
             heapq.heappush(heap, (g_now, j))
@@ -171,9 +175,24 @@ def greedy_removal_loop(indptr, indices, data, q, hard, omega):
             reverts += 1
             continue
         for t in range(lo, hi):
-            cover[idx[t]] -= dat[t]
+            c = cover[idx[t]] - dat[t]
+            cover[idx[t]] = c
+            inv[idx[t]] = 1.0 / np.float64(c) if c > 0 else 0.0
         state[j] = 1
     out = np.empty(n, np.float64)
     for i in range(n):
         out[i] = cover[new_of[i]]
     return state, out, pops, reverts
+
+
+@njit(cache=True, nogil=True)
+def columns_have_distinct_rows(indptr, indices, n):
+    """True when no column of the CSC structure stores a row twice (one pass, a stamp per row)."""
+    stamp = np.full(n, -1, np.int64)
+    for j in range(len(indptr) - 1):
+        for t in range(indptr[j], indptr[j + 1]):
+            i = indices[t]
+            if stamp[i] == j:
+                return False
+            stamp[i] = j
+    return True

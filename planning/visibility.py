@@ -771,7 +771,7 @@ def position_visibility(points: np.ndarray, normals: np.ndarray, views: ViewSet,
     if len(seams) and (cols_a[seams] < cols_a[seams - 1]).any():  # not expected; keep it correct anyway
         o = np.argsort(cols_a, kind="stable")
         cols_a, rows_a, vals_a = cols_a[o], rows_a[o], vals_a[o]
-    indptr = np.searchsorted(cols_a, np.arange(len(table) + 1)).astype(np.int64)  # cols_a is sorted
+    indptr = np.searchsorted(cols_a, np.arange(len(table) + 1, dtype=cols_a.dtype)).astype(np.int64)  # cols_a is sorted
     return sparse.csc_matrix((vals_a, rows_a, indptr), shape=(len(pts), len(table))), table
 
 
@@ -789,6 +789,22 @@ def slot_counts(mask: sparse.spmatrix) -> sparse.csc_matrix:
 
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.int8)  #: set bits of each byte value
+
+
+def view_matrix(mask: sparse.spmatrix, table: np.ndarray, n_views: int) -> sparse.csc_matrix:
+    """``(N, n_views)`` bool CSC visibility of every view from a position mask matrix
+    (``position_visibility``; ``table`` its slot table), without going through (sample, view)
+    pair lists: the gimbal rig's removal matrix."""
+    from planning.visibility_kernels import expand_slots_csc
+
+    m = sparse.csc_matrix(mask)
+    if m.shape[1] != len(table):
+        raise ValueError(f"mask has {m.shape[1]} position columns, table {len(table)} rows")
+    indptr, indices = expand_slots_csc(m.indptr.astype(np.int64), m.indices, m.data, np.asarray(table, np.int64),
+                                       int(n_views))
+    out = sparse.csc_matrix((np.ones(len(indices), bool), indices, indptr), shape=(m.shape[0], int(n_views)))
+    out.sort_indices()  # rows in order, as the (sample, view) pair path gives them
+    return out
 
 
 def expand_slots(mask: sparse.spmatrix, table: np.ndarray, views: np.ndarray) -> sparse.csr_matrix:

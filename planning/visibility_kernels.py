@@ -175,3 +175,31 @@ def unoccluded(occ_sorted, o, ps, pg, mk, order):
             vals[n] = mk[j]
             n += 1
     return rows, cols, vals
+
+
+@njit(cache=True, nogil=True)
+def expand_slots_csc(indptr, indices, data, table, n_views):
+    """Per-view CSC structure ``(indptr (V+1,), indices)`` from a per-position bit-mask CSC
+    (``position_visibility``): column ``table[g, k]`` holds the rows of position g's column
+    whose bit k is set, in that column's order. Views absent from ``table`` get empty columns."""
+    g_n, k_n = table.shape
+    counts = np.zeros(n_views + 1, np.int64)
+    for g in range(g_n):
+        for t in range(indptr[g], indptr[g + 1]):
+            m = np.int64(data[t])
+            for k in range(k_n):
+                if (m >> k) & 1 and table[g, k] >= 0:
+                    counts[table[g, k] + 1] += 1
+    for v in range(n_views):
+        counts[v + 1] += counts[v]
+    out = np.empty(counts[n_views], indices.dtype)
+    fill = counts[:n_views].copy()
+    for g in range(g_n):
+        for t in range(indptr[g], indptr[g + 1]):
+            m = np.int64(data[t])
+            for k in range(k_n):
+                v = table[g, k]
+                if (m >> k) & 1 and v >= 0:
+                    out[fill[v]] = indices[t]
+                    fill[v] += 1
+    return counts, out

@@ -150,6 +150,9 @@ def test_observing_stations_counts_distinct_stations():
     # units (views) sharing stations: stations 0..9, four views each
     assert np.array_equal(observing_stations(units, np.arange(40) // 4, np.arange(40)),
                           (dense.reshape(300, 10, 4) > 0).any(axis=2).sum(axis=1))
+    # a column storing a sample twice still counts one station
+    dup = sparse.csc_matrix((np.ones(4), np.array([0, 1, 1, 2]), np.array([0, 3, 4])), shape=(3, 2))
+    assert observing_stations(dup, np.arange(2), np.arange(2)).tolist() == [1, 1, 1]
     # a column storing a sample twice still counts the station once
     dup = sparse.csc_matrix((np.ones(5), np.array([0, 0, 1, 2, 0]), np.array([0, 2, 4, 5])), shape=(3, 3))
     assert dup.nnz == 5

@@ -190,6 +190,22 @@ def test_compiled_kernel_matches_the_numpy_reference(box_bundle, monkeypatch, sm
     assert (culled != ref).nnz == 0 and culled.indices.dtype == np.int32
 
 
+def test_view_matrix_from_position_masks_matches_the_pairs(box_bundle):
+    from planning import visibility as V
+
+    m = load_bundle(box_bundle).t1
+    s = sample_mesh(m, np.zeros(m.n_faces), 3.0)
+    v = candidate_views(s.points, 120.0, 15.0, 30.0, seed=2)
+    scene = m.raycasting_scene()
+    mask, table = V.position_visibility(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="culled")
+    got = V.view_matrix(mask, table, len(v))
+    want = visibility_matrix(s.points, s.normals, v, CAM, VisibilityParams(), scene, method="exact").tocsc()
+    assert want.nnz > 10_000 and got.shape == want.shape and (got != want).nnz == 0
+    assert got.has_sorted_indices and np.array_equal(got.indices, want.indices)
+    with pytest.raises(ValueError, match="position columns"):
+        V.view_matrix(mask[:, :3], table, len(v))
+
+
 def test_slot_counts_are_popcounts():
     from planning.visibility import slot_counts
 
