@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -880,9 +881,24 @@ def compiled_kernels_available() -> bool:
     return True
 
 
+_PARALLEL = threading.Lock()
+
+
+def _serialised(fn):
+    """``fn`` (a parallel numba loop) called under one process-wide lock: numba's fallback
+    threading layer (workqueue, where OpenMP and TBB are missing) aborts on concurrent parallel
+    launches from two threads (the mission controller plans from worker threads)."""
+
+    def call(*args):
+        with _PARALLEL:
+            return fn(*args)
+
+    return call
+
+
 def _kernels() -> dict:
     """The compiled loops (``planning.visibility_kernels``), imported on first use."""
     from planning import visibility_kernels as k
 
-    return {"fill": k.fill, "pack": k.pack, "sort_by_sample": k.sort_by_sample, "rays_of": k.rays_of,
-            "unoccluded": k.unoccluded}
+    return {"fill": _serialised(k.fill), "pack": k.pack, "sort_by_sample": k.sort_by_sample,
+            "rays_of": _serialised(k.rays_of), "unoccluded": k.unoccluded}
