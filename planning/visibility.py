@@ -426,45 +426,12 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
                   np.array(bounds, np.float32), int(k_slots))
         geo = (seg_start_of_group.astype(np.int64), seg_b.astype(np.int64), seg_e.astype(np.int64),
                px, py, pz, nx, ny, nz, gx, gy, gz)
-        want = scene is not None and not defer_occlusion
-        win.pop("rays")  # built in sample order at each flush (``rays_of``), not stored per pair
         seg_n_group = np.rint(per_group).astype(np.int64)
+    if compiled:
+        yield from _compiled_blocks(starts, kern, geo, consts, seg_n_group, mdt, scene, defer_occlusion, ray_pairs,
+                                    flush, win, gviews, gpos, order, pts_s, nrm_s)
+        return
     for a, b in zip(starts[:-1], starts[1:]):
-        if compiled:
-            # each position's pairs are written at its candidate offset in the window, then packed
-            cand = seg_n_group[a:b]
-            tot = int(cand.sum())
-            if tot == 0:
-                continue
-            direct = want
-            base = fill if direct else 0
-            if not direct or base + tot > len(win["ps"]):
-                cap = base + tot if not direct else max(base + tot, int(ray_pairs) + int(chunk_pairs))
-                new_win = {k: np.empty((cap,) + v.shape[1:], v.dtype) for k, v in win.items()}
-                if direct and fill:
-                    for k in win:
-                        new_win[k][:fill] = win[k][:fill]
-                win = new_win if direct else win
-                dst = new_win
-            else:
-                dst = win
-            coff = base + np.cumsum(cand) - cand
-            got = kern["fill"](int(a), int(b), coff, *geo, *consts, dst["ps"], dst["pg"], dst["mk"])
-            end = int(kern["pack"](coff, got, base, dst["ps"], dst["pg"], dst["mk"]))
-            if not direct:
-                if end == base:
-                    continue
-                ps, pg, mask = dst["ps"][:end], dst["pg"][:end], dst["mk"][:end]
-                if defer_occlusion:
-                    yield gpos, ps, pg, mask, order, pts_s, nrm_s
-                else:
-                    yield gviews, order[ps], pg, mask
-                continue
-            fill = end
-            if fill >= ray_pairs:
-                yield flush(fill)
-                fill = 0
-            continue
         s0, s1 = seg_start_of_group[a], seg_start_of_group[b]
         ln = seg_n[s0:s1]
         tot = int(ln.sum())
@@ -573,6 +540,47 @@ def _visible_blocks(points: np.ndarray, normals: np.ndarray, views: ViewSet, cam
             fill = 0
     if fill:
         yield flush(fill)
+
+
+def _compiled_blocks(starts, kern, geo, consts, seg_n_group, mdt, scene, defer_occlusion, ray_pairs, flush, win,
+                     gviews, gpos, order, pts_s, nrm_s):
+    """The chunk loop of ``_visible_blocks`` on the compiled kernel: each chunk of positions
+    ``starts[i]..starts[i+1]`` gives its pairs (conditions 1-3, position order); they are yielded
+    as they come (no scene, or occlusion deferred) or gathered into windows of about
+    ``ray_pairs`` whose rays ``flush`` casts (in sample order)."""
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    held = 0
+
+    def cast_window():
+        for k, i in (("ps", 0), ("pg", 1), ("mk", 2)):
+            win[k] = np.concatenate([p[i] for p in parts])
+        parts.clear()
+        return flush(len(win["ps"]))
+
+    for a, b in zip(starts[:-1], starts[1:]):
+        cand = seg_n_group[a:b]  # each position's candidates: the room its pairs may need
+        tot = int(cand.sum())
+        if tot == 0:
+            continue
+        ps, pg, mk = np.empty(tot, np.int64), np.empty(tot, np.int64), np.empty(tot, mdt)
+        start = np.cumsum(cand) - cand
+        got = kern["fill"](int(a), int(b), start, *geo, *consts, ps, pg, mk)
+        end = int(kern["pack"](start, got, 0, ps, pg, mk))
+        if end == 0:
+            continue
+        ps, pg, mk = ps[:end], pg[:end], mk[:end]
+        if defer_occlusion:
+            yield gpos, ps, pg, mk, order, pts_s, nrm_s
+        elif scene is None:
+            yield gviews, order[ps], pg, mk
+        else:
+            parts.append((ps, pg, mk))
+            held += end
+            if held >= ray_pairs:
+                yield cast_window()
+                held = 0
+    if parts:
+        yield cast_window()
 
 
 #: below this many box-footprint candidate pairs the compiled path skips the row intervals (their
