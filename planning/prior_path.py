@@ -122,7 +122,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
     (default: all); the others still count in g (Eqs. 6-7) but may lose their last view.
 
     ``compiled`` runs the loop in ``planning.removal_kernel`` (numba; the same result bit for
-    bit, about 2x faster on a 0.8 km^2 city); ``compiled=False`` runs the Python loop below, the
+    bit, about 1.6x faster on a 0.8 km^2 city); ``compiled=False`` runs the Python loop below, the
     reference it is tested against."""
     a = units.tocsc() if sparse.issparse(units) else sparse.csc_matrix(units)
     n, u = a.shape
@@ -271,7 +271,7 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
     _, st = np.unique(station_of_unit, return_inverse=True)
     if len(st) == 0 or int(st.max()) + 1 == n_units:
         # one station per unit (the five-camera rig): a sample's stations are its stored entries,
-        # when no column stores a sample twice (checked column by column: the last write wins)
+        # when no column stores a sample twice (checked in one compiled pass)
         from planning.removal_kernel import columns_have_distinct_rows
 
         m = units if sparse.isspmatrix_csc(units) else sparse.csc_matrix(units)
@@ -291,7 +291,9 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
                     stations_seeing: np.ndarray | None = None) -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
-    to units), the local improvement when ``improve`` (step 6), then the tour. ``vis``
+    to units), the local improvement when ``improve`` (step 6), then the tour.
+    ``stations_seeing (N,)``: how many candidate stations observe each sample, when the caller
+    already knows it (else ``observing_stations``). ``vis``
     of the result is left empty (``plan_prior_path`` fills it)."""
     if rig not in ("five", "gimbal"):
         raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")

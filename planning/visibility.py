@@ -30,8 +30,11 @@ share the BVH nodes around it, which makes open3d ~1.5x faster than in position 
   'culled' the same matrix, less work: each footprint row is cut to the x interval of the
            union of the views' frustum polygons in that strip (``_row_intervals``; where all
            positions share a height and rotations it is tabulated once for one position on
-           5 cm offsets and translated, ``_template_row_intervals``), candidate
-           chunks are small (300 k pairs, cache-sized), and where every position holds the same
+           5 cm offsets and translated, ``_template_row_intervals``; problems under
+           ``SMALL_BOX_PAIRS`` box pairs keep the boxes), the pairs are tested and their rays
+           built by the compiled loops of ``planning.visibility_kernels`` (numba, the numpy
+           path's float32 arithmetic: the same answers bit for bit; without numba, numpy in
+           300 k-pair chunks), and where every position holds the same
            rotations in each slot (prior-path stations) the frustum test is a look-up of the
            pair's downward direction (u, v) = (dx, dy) / -dz in a table of view bit masks
            (``_direction_lut``); pairs in table cells that a frustum edge may cross get the
