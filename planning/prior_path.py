@@ -68,8 +68,8 @@ from planning.sample import Samples, sample_mesh, sample_triangles
 from planning.scene import Mesh
 from planning.tour import closed_tour
 from planning.view import ViewSet
-from planning.visibility import (METHODS, VisibilityParams, expand_slots, position_visibility, slot_counts,
-                                 view_matrix)
+from planning.visibility import (METHODS, VisibilityParams, compiled_kernels_available, expand_slots,
+                                 position_visibility, slot_counts, view_matrix)
 
 
 @dataclass
@@ -129,7 +129,7 @@ def greedy_removal(units: sparse.spmatrix, q: np.ndarray, omega: float = 3.0,
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (n,):
         raise ValueError(f"q must have one value per sample ({n}), got {q.shape}")
-    if compiled:
+    if compiled and compiled_kernels_available():
         from planning.removal_kernel import greedy_removal_loop
 
         hard = np.ones(n, bool) if constrained is None else np.asarray(constrained, bool).reshape(n)
@@ -271,11 +271,10 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
     _, st = np.unique(station_of_unit, return_inverse=True)
     if len(st) == 0 or int(st.max()) + 1 == n_units:
         # one station per unit (the five-camera rig): a sample's stations are its stored entries,
-        # when no column stores a sample twice (checked in one compiled pass)
-        from planning.removal_kernel import columns_have_distinct_rows
-
+        # when no column stores a sample twice (checked in one compiled pass; without numba the
+        # general count below)
         m = units if sparse.isspmatrix_csc(units) else sparse.csc_matrix(units)
-        if columns_have_distinct_rows(m.indptr.astype(np.int64), m.indices, m.shape[0]):
+        if compiled_kernels_available() and _distinct_rows(m):
             return np.bincount(m.indices, minlength=m.shape[0])
     a = sparse.csr_matrix(units, dtype=np.float64)
     a.data[:] = 1.0
@@ -283,6 +282,12 @@ def observing_stations(units: sparse.spmatrix, station_of_view: np.ndarray, unit
                                shape=(a.shape[1], int(st.max()) + 1 if a.shape[1] else 0))
     m = (a @ onehot).tocsr()
     return np.diff(m.indptr)
+
+
+def _distinct_rows(m: sparse.csc_matrix) -> bool:
+    from planning.removal_kernel import columns_have_distinct_rows
+
+    return bool(columns_have_distinct_rows(m.indptr.astype(np.int64), m.indices, m.shape[0]))
 
 
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,

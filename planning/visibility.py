@@ -21,7 +21,7 @@ views that see the pair are kept as a bit mask per pair); one occlusion ray per 
 (sample, position) pair serves all views there. Candidates are chunked (``chunk_pairs``
 candidate pairs at a time); the rays of the surviving pairs are built as each chunk passes
 (float32, the arithmetic of ``_occluded``, so every ray is the one the previous
-implementation cast) and cast about 1 M at a time, sorted by sample: rays from one origin
+implementation cast) and cast about 2 M at a time, sorted by sample: rays from one origin
 share the BVH nodes around it, which makes open3d ~1.5x faster than in position order. The answer of each ray is the same in any order (a test in
 ``tests/test_planning_visibility.py`` checks the batching against one ray per pair).
 
@@ -807,11 +807,13 @@ def view_matrix(mask: sparse.spmatrix, table: np.ndarray, n_views: int) -> spars
     """``(N, n_views)`` bool CSC visibility of every view from a position mask matrix
     (``position_visibility``; ``table`` its slot table), without going through (sample, view)
     pair lists: the gimbal rig's removal matrix."""
-    from planning.visibility_kernels import expand_slots_csc
-
     m = sparse.csc_matrix(mask)
     if m.shape[1] != len(table):
         raise ValueError(f"mask has {m.shape[1]} position columns, table {len(table)} rows")
+    if not compiled_kernels_available():
+        return sparse.csc_matrix(expand_slots(m, table, np.arange(int(n_views))))
+    from planning.visibility_kernels import expand_slots_csc
+
     indptr, indices = expand_slots_csc(m.indptr.astype(np.int64), m.indices, m.data, np.asarray(table, np.int64),
                                        int(n_views))
     out = sparse.csc_matrix((np.ones(len(indices), bool), indices, indptr), shape=(m.shape[0], int(n_views)))
