@@ -25,9 +25,12 @@ Revisit replaces DUSt3R with the known geometry:
    is filled down to the ground (a T1 terrain height model): a raised building's volume
    is the whole building, a removed one reaches down to the uncovered ground.
 4. A cluster is completed with a T1 building it involves (``BuildingObjects.touching``:
-   new structure attached to it, or the cluster covers part of its roof; a mask spilling
-   onto a neighbour's facade does not): the change volume of a raised, extended or
-   removed building is the whole building. Clusters with fewer than
+   new structure attached to it -- triangulated points on it, or an extension's roof
+   extent standing against its wall --, or the cluster covers part of its roof; a mask
+   spilling onto a neighbour's facade does not): the change volume of a raised, extended
+   or removed building is the whole building (the bundle contract's ground truth of a
+   modified building: the union of old and new). A building is the union of the source
+   objects that are its parts (``building_units``: a roof and its walls exported apart). Clusters with fewer than
    ``min_cluster_points`` points or a hull volume under ``min_change_volume_m3`` dropped.
 
 ``ChangeCluster.kind``: 'added' when triangulated T2 structure above T1 dominates,
@@ -42,6 +45,7 @@ import numpy as np
 
 from perception.geometry import Pose, backproject
 from planning.config import LABEL_ID
+from planning.priors import building_groups
 
 VEGETATION = LABEL_ID["vegetation"]
 BRIDGE = LABEL_ID["bridge"]
@@ -203,8 +207,10 @@ class GroundModel:
 
 
 class BuildingObjects:
-    """T1 buildings as separate objects (``Mesh.face_object`` of building-labelled faces;
-    a bundle whose buildings are one object gives no completion). A change cluster that
+    """T1 buildings as separate objects: connected pieces of the building-labelled faces
+    of each source object (``planning.priors.building_groups``, so the buildings of one
+    merged mesh come apart), the parts of one building joined again by
+    ``building_units``; where one piece holds nearly all, no completion. A change cluster that
     touches an object with enough of its points (``contact_m``, ``min_fraction``) is
     completed with it: the change volume of a raised, extended or removed building is
     the whole building."""
@@ -221,7 +227,8 @@ class BuildingObjects:
         if not len(sel):
             return
         tri = mesh.vertices[mesh.faces[sel]]
-        obj = mesh.face_object[sel].astype(np.int64)
+        # connected pieces of each source object: a merged mesh's buildings come apart too
+        obj = building_groups(mesh)[sel]
         # vertices, centroids, and points over large faces (about one per spacing^2), so a
         # coarse mesh's roof (two triangles of a box) is represented over its whole area
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -244,18 +251,21 @@ class BuildingObjects:
         _, counts = np.unique(grp, return_counts=True)
         if counts.max() > max(1, max_objects_fraction * len(grp)) and len(counts) < 3:
             return
-        self.points, self.group = pts, grp
+        self.points, self.group = pts, building_units(pts, grp)
         self.tree = cKDTree(self.points)
 
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
-                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3) -> list[int]:
+                 new_structure: np.ndarray | None = None, min_coverage: float = 0.3,
+                 roof_extent: np.ndarray | None = None) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
         that the change involves as a whole: either new structure (``new_structure``,
-        T2 points above T1: an extension or a raise) touches it with 5 points, or the
-        cluster's points at roof height cover at least ``min_coverage`` of the object's
-        roof (its points within 1.5 m of its top, within ``contact_m``): a removed or
-        raised building's old roof
-        is inside every view's mask, while a mask that spills from a change onto a
+        triangulated T2 points above T1: an extension or a raise) touches it with 5
+        points; or it is the one building that the most (and 5) points of the new roof
+        (``roof_extent``: its extent from the masks where no T1 roof is, with the
+        triangulated points) touch, as an extension's roof touches the wall it stands
+        against; or the cluster's points at roof height cover at least ``min_coverage``
+        of the object's roof (its points within 1.5 m of its top, within ``contact_m``):
+        a removed or raised building's old roof is inside every view's mask, while a mask that spills from a change onto a
         neighbour's facade touches the neighbour without reaching its roof (measured on
         the demo scene: the facade beside a removed building)."""
         from scipy.spatial import cKDTree
@@ -273,6 +283,17 @@ class BuildingObjects:
             dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
             gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
             new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
+        if roof_extent is not None and len(roof_extent):
+            # an extension stands against its building: of the new roof's points off any
+            # T1 roof, the most lie next to that building's wall; a neighbour across a gap
+            # gets fewer (demo scene: an annex 1.4 m from the next building)
+            pts = np.concatenate([roof_extent] + ([new_structure] if new_structure is not None else []))
+            dr, idr = self.tree.query(pts, k=1, distance_upper_bound=contact_m)
+            gr, nr = np.unique(self.group[idr[np.isfinite(dr)]], return_counts=True)
+            if len(gr):
+                best = int(np.argmax(nr))
+                if nr[best] >= 5 and np.sum(nr == nr[best]) == 1:
+                    new_hit.add(int(gr[best]))
         for a, c in zip(g, n):
             if c < max(5, min_fraction * len(cluster)):
                 continue
@@ -384,6 +405,59 @@ def _dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     return np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False))
+
+
+def building_units(points: np.ndarray, group: np.ndarray, slack_m: float = 1.0, contact_m: float = 0.6) -> np.ndarray:
+    """``(N,)`` building id per point: source objects that are parts of one building
+    (a roof and its walls exported as two objects) joined. Two objects are parts of one
+    building when the plan-view box of one lies inside the other's (grown by ``slack_m``)
+    and their points come within ``contact_m``; neighbours in a row stand side by side,
+    so neither box holds the other and they stay apart. Ids are renumbered 0..B-1 in the
+    order of first appearance."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    ids, inv = np.unique(group, return_inverse=True)
+    n = len(ids)
+    if n < 2:
+        return inv.astype(np.int64)
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    np.minimum.at(lo, inv, points[:, :2])
+    np.maximum.at(hi, inv, points[:, :2])
+    # candidate pairs (i, j): box i inside box j grown by the slack (blocks of rows)
+    cand = []
+    for r0 in range(0, n, 1024):
+        r = slice(r0, min(n, r0 + 1024))
+        inside = np.all((lo[r, None] >= lo[None] - slack_m) & (hi[r, None] <= hi[None] + slack_m), axis=2)
+        i, j = np.nonzero(inside)
+        i = i + r0
+        cand.append(np.stack([i[i != j], j[i != j]], axis=1))
+    cand = np.concatenate(cand)
+    keep = []
+    order = np.argsort(inv, kind="stable")
+    starts = np.searchsorted(inv[order], np.arange(n + 1))
+    trees: dict[int, cKDTree] = {}
+
+    def pts_of(k: int) -> np.ndarray:
+        return points[order[starts[k]:starts[k + 1]]]
+
+    for i, j in cand:
+        if j not in trees:
+            trees[j] = cKDTree(pts_of(j))
+        d, _ = trees[j].query(pts_of(i), k=1, distance_upper_bound=contact_m)
+        if np.isfinite(d).any():
+            keep.append((i, j))
+    if not keep:
+        return inv.astype(np.int64)
+    k = np.array(keep)
+    graph = coo_matrix((np.ones(len(k)), (k[:, 0], k[:, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    _, first, unit = np.unique(comp[inv], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[unit].astype(np.int64)
 
 
 def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.5) -> list[list[int]]:
@@ -562,6 +636,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         Q = np.concatenate([groups[i] for i in members])
         Qs = np.concatenate([gsrc[i] for i in members])
         new = Q[Qs == 1]  # triangulated new structure
+        free_roof = np.zeros((0, 3))  # the new roof's extent where no T1 building stands
         if len(Q) < params.min_cluster_points and len(new) < min_roof:
             continue
         if params.roof_extent and len(new) >= params.min_roof_points:
@@ -574,9 +649,10 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                 v, h = view_consistency(R, np.zeros(len(R), bool), views)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
                 if len(R) and buildings is not None:
+                    free_roof = R[~buildings.over_others(R, [], radius_m=0.5)]
                     # a mask spilling onto a neighbour's roof must not carry the new roof
                     # over it: plane points over T1 buildings the change does not involve go
-                    own = buildings.touching(Q, new_structure=new) if params.complete_buildings else []
+                    own = buildings.touching(Q, new_structure=new, roof_extent=free_roof) if params.complete_buildings else []
                     R = R[~buildings.over_others(R, own)]
                 if len(R):
                     Q = np.concatenate([Q, R])
@@ -601,7 +677,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         full = np.concatenate([Q, down]) if len(down) else Q
         completed: list[int] = []
         if buildings is not None and params.complete_buildings:
-            completed = buildings.touching(full, new_structure=new)
+            completed = buildings.touching(full, new_structure=new, roof_extent=free_roof)
             if completed:
                 full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
         vol = hull_volume(full)

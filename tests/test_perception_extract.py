@@ -207,3 +207,56 @@ def test_new_structure_hides_a_neighbour_roof_without_removing_it():
     clusters = extract_changes(views, ground, DetectionParams(min_cluster_points=10))
     assert [c.kind for c in clusters] == ["added"]
     assert clusters[0].points[:, 0].max() < 10  # the tower only
+
+
+def _split_roof(t1):
+    """The building faces facing up become an object of their own (a roof exported apart
+    from its walls, as many city models are)."""
+    tri = t1.vertices[t1.faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    up = (t1.face_labels == LABEL_ID["building"]) & (n[:, 2] > 0.9 * np.linalg.norm(n, axis=1))
+    t1.face_object = t1.face_object.copy()
+    t1.face_object[up] = t1.face_object.max() + 1 + t1.face_object[up]
+    return t1
+
+
+def test_building_units_join_a_roof_and_its_walls_not_a_neighbour():
+    from perception.extract import building_units
+
+    g = np.mgrid[-10:10.1:1.0, -10:10.1:1.0].reshape(2, -1).T
+    roof_a = np.c_[g, np.full(len(g), 8.0)]
+    walls_a = np.concatenate([np.c_[np.full(21, x), np.arange(-10, 11.0), np.full(21, z)]
+                              for x in (-10.0, 10.0) for z in (0.0, 4.0, 8.0)])
+    b = roof_a + [20.0, 0.0, 4.0]  # a taller neighbour wall to wall in a row
+    walls_b = np.concatenate([walls_a, walls_a[walls_a[:, 2] == 8.0] + [0, 0, 4.0]]) + [20.0, 0.0, 0.0]
+    pts = np.concatenate([roof_a, walls_a, b, walls_b])
+    grp = np.repeat([5, 9, 2, 7], [len(roof_a), len(walls_a), len(b), len(walls_b)])
+    unit = building_units(pts, grp)
+    u = [np.unique(unit[grp == k]) for k in (5, 9, 2, 7)]
+    assert all(len(x) == 1 for x in u)
+    assert u[0][0] == u[1][0] and u[2][0] == u[3][0] and u[0][0] != u[2][0]
+    assert sorted(np.unique(unit)) == [0, 1]
+
+
+@pytest.mark.parametrize("merged", [False, True])
+def test_an_extension_completes_its_building(merged):
+    # A (20 x 20 x 8 m, roof and walls two objects) gets a 10 m annex on its east wall,
+    # 1.4 m short of its neighbour B; T2 triangulates only the middle of the annex roof.
+    # merged: the whole T1 is one object (a photogrammetry mesh): its pieces still count
+    t1 = _split_roof(box_mesh([(0.0, 0.0, 20.0, 20.0, 8.0), (26.4, 0.0, 10.0, 20.0, 10.0),
+                               (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)]))
+    if merged:
+        t1.face_object = np.zeros_like(t1.face_object)
+    buildings = BuildingObjects(t1)
+    assert len(np.unique(buildings.group)) == 4
+    annex = box_corners(15.0, 0.0, 10.0, 20.0, 8.0)
+    views = _views(t1, _silhouette(annex), t2_changed=_roof_grid(14, 17, -9, 9, 8.0))
+    clusters = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10), buildings=buildings)
+    new = [c for c in clusters if c.kind == "added"]
+    assert len(new) == 1
+    assert len(new[0].evidence["completed"]) == 1, "the extension was not completed with its building (alone)"
+    lo, hi = new[0].points.min(0), new[0].points.max(0)
+    assert lo[0] < -9 and hi[0] > 18 and lo[1] < -9 and hi[1] > 9  # A and the annex
+    assert hi[2] < 9.5 and hi[0] < 21.5  # not B
+    for c in clusters:  # A's east wall, hidden behind the annex at T2, is inside it
+        assert np.all(c.points.min(0) >= lo - 0.5) and np.all(c.points.max(0) <= hi + 0.5)
