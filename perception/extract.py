@@ -30,8 +30,9 @@ Revisit replaces DUSt3R with the known geometry:
    spilling onto a neighbour's facade does not): the change volume of a raised, extended
    or removed building is the whole building (the bundle contract's ground truth of a
    modified building: the union of old and new). A building is the union of the source
-   objects that are its parts (``building_units``: a roof and its walls exported apart). Clusters with fewer than
-   ``min_cluster_points`` points or a hull volume under ``min_change_volume_m3`` dropped.
+   objects that are its parts (``building_units``: a roof and its walls exported apart).
+   Clusters with fewer than ``min_cluster_points`` points or a hull volume under
+   ``min_change_volume_m3`` dropped.
 
 ``ChangeCluster.kind``: 'added' when triangulated T2 structure above T1 dominates,
 'removed' when raised T1 structure without T2 support dominates, else 'mixed'.
@@ -210,10 +211,10 @@ class BuildingObjects:
     """T1 buildings as separate objects: connected pieces of the building-labelled faces
     of each source object (``planning.priors.building_groups``, so the buildings of one
     merged mesh come apart), the parts of one building joined again by
-    ``building_units``; where one piece holds nearly all, no completion. A change cluster that
-    touches an object with enough of its points (``contact_m``, ``min_fraction``) is
-    completed with it: the change volume of a raised, extended or removed building is
-    the whole building."""
+    ``building_units``; where one piece holds nearly all, no completion. A change
+    cluster that touches an object with enough of its points (``contact_m``,
+    ``min_fraction``) is completed with it: the change volume of a raised, extended or
+    removed building is the whole building."""
 
     def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0):
         from scipy.spatial import cKDTree
@@ -265,9 +266,10 @@ class BuildingObjects:
         triangulated points) touch, as an extension's roof touches the wall it stands
         against; or the cluster's points at roof height cover at least ``min_coverage``
         of the object's roof (its points within 1.5 m of its top, within ``contact_m``):
-        a removed or raised building's old roof is inside every view's mask, while a mask that spills from a change onto a
-        neighbour's facade touches the neighbour without reaching its roof (measured on
-        the demo scene: the facade beside a removed building)."""
+        a removed or raised building's old roof is inside every view's mask, while a mask
+        that spills from a change onto a neighbour's facade touches the neighbour without
+        reaching its roof (measured on the demo scene: the facade beside a removed
+        building)."""
         from scipy.spatial import cKDTree
 
         if self.tree is None or not len(cluster):
@@ -652,7 +654,8 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                     free_roof = R[~buildings.over_others(R, [], radius_m=0.5)]
                     # a mask spilling onto a neighbour's roof must not carry the new roof
                     # over it: plane points over T1 buildings the change does not involve go
-                    own = buildings.touching(Q, new_structure=new, roof_extent=free_roof) if params.complete_buildings else []
+                    own = (buildings.touching(Q, new_structure=new, roof_extent=free_roof)
+                           if params.complete_buildings else [])
                     R = R[~buildings.over_others(R, own)]
                 if len(R):
                     Q = np.concatenate([Q, R])
