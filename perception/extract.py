@@ -274,33 +274,26 @@ class BuildingObjects:
 
         if self.tree is None or not len(cluster):
             return []
-        d, idx = self.tree.query(cluster, k=1, distance_upper_bound=contact_m)
-        hit = np.isfinite(d)
-        if not hit.any():
+        touch = self._contacts(cluster, contact_m)
+        if not touch:
             return []
-        g, n = np.unique(self.group[idx[hit]], return_counts=True)
         out = []
-        new_hit = set()
-        if new_structure is not None and len(new_structure):
-            dn, idn = self.tree.query(new_structure, k=1, distance_upper_bound=contact_m)
-            gn, nn = np.unique(self.group[idn[np.isfinite(dn)]], return_counts=True)
-            new_hit = {int(a) for a, c in zip(gn, nn) if c >= 5}
-        if roof_extent is not None and len(roof_extent):
+        new = self._contacts(new_structure, contact_m)
+        new_hit = {a for a, c in new.items() if c >= 5}
+        roof = self._contacts(roof_extent, contact_m)
+        if roof_extent is not None and len(roof_extent) and (roof or new):
             # an extension stands against its building: of the new roof's points off any
             # T1 roof, the most lie next to that building's wall; a neighbour across a gap
             # gets fewer (demo scene: an annex 1.4 m from the next building)
-            pts = np.concatenate([roof_extent] + ([new_structure] if new_structure is not None else []))
-            dr, idr = self.tree.query(pts, k=1, distance_upper_bound=contact_m)
-            gr, nr = np.unique(self.group[idr[np.isfinite(dr)]], return_counts=True)
-            if len(gr):
-                best = int(np.argmax(nr))
-                if nr[best] >= 5 and np.sum(nr == nr[best]) == 1:
-                    new_hit.add(int(gr[best]))
-        for a, c in zip(g, n):
+            both = {a: roof.get(a, 0) + new.get(a, 0) for a in roof.keys() | new.keys()}
+            best = max(both, key=both.get)
+            if both[best] >= 5 and list(both.values()).count(both[best]) == 1:
+                new_hit.add(best)
+        for a, c in touch.items():
             if c < max(5, min_fraction * len(cluster)):
                 continue
-            if int(a) not in new_hit:
-                pts = self.points_of(int(a))
+            if a not in new_hit:
+                pts = self.points_of(a)
                 top = pts[:, 2].max()
                 pts = pts[pts[:, 2] >= top - 1.5]  # its roof
                 # ... covered by cluster points at roof height: a facade reaching up to the
@@ -311,8 +304,16 @@ class BuildingObjects:
                 dd, _ = cKDTree(at_roof).query(pts, k=1, distance_upper_bound=contact_m)
                 if np.isfinite(dd).mean() < min_coverage:
                     continue
-            out.append(int(a))
+            out.append(a)
         return out
+
+    def _contacts(self, points: np.ndarray | None, contact_m: float) -> dict[int, int]:
+        """Building id -> how many of ``points`` have it nearest within ``contact_m``."""
+        if points is None or not len(points):
+            return {}
+        d, idx = self.tree.query(points, k=1, distance_upper_bound=contact_m)
+        g, n = np.unique(self.group[idx[np.isfinite(d)]], return_counts=True)
+        return {int(a): int(c) for a, c in zip(g, n)}
 
     def points_of(self, group: int) -> np.ndarray:
         return self.points[self.group == group]
