@@ -108,6 +108,21 @@ def evaluate(
 
 
 @app.command()
+def replay(
+    result_dir: Path = typer.Argument(..., help="result folder of a rehearsal or a flight (frames/, log.jsonl)"),
+    out: Path = typer.Option(..., "--out", "-o", help="new result folder to write"),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="T1 scene bundle (default: the one the source names)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c",
+                                          help="config whose perception settings to use (default: the source's)"),
+) -> None:
+    """Run perception and tracking again on a flown folder's frames (same images, same
+    exploration decisions): reproduce a flight's hulls, or compare perception settings."""
+    from mission.replay import run_replay
+
+    _run(run_replay, result_dir, out, scene_dir=scene, config=config)
+
+
+@app.command()
 def fly(
     scene_dir: Optional[Path] = typer.Argument(None, help="scene bundle (T1)"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="vehicle field config YAML"),

@@ -83,6 +83,13 @@ async def test_fly_tiny_scene_like_the_rehearsal(tiny, tmp_path):
     # the flight's tracker handed the planner a target (whether its first explore stop falls
     # inside these 18 stops depends on when a second frame confirms the area)
     assert any(r.get("target") is not None for r in records(out, "view"))
+    # the flight folder replays to the flight's own hulls (revisit replay; the scene and
+    # config are the ones the flight's log and config.resolved.yaml name)
+    from mission.replay import run_replay
+
+    rep = run_replay(out, tmp_path / "replay", quiet=True, report=False)
+    assert rep["replay"]["frames"] == s["views_flown"] and s["changes"]
+    assert sorted(c["volume_m3"] for c in rep["changes"]) == pytest.approx(sorted(c["volume_m3"] for c in s["changes"]), rel=1e-6)
 
 
 async def test_lost_frame_rejected_partial_uploads_and_a_lossy_link(tiny, tmp_path):

@@ -30,15 +30,23 @@ def scene_and_config(tmp_path_factory):
     return root, cfg, d
 
 
-def test_rehearsal_finds_the_added_box(scene_and_config):
-    from mission.evaluate import run_evaluate
-    from mission.journal import SUMMARY_KEYS
+@pytest.fixture(scope="module")
+def flown(scene_and_config):
     from mission.rehearsal import run_rehearsal
     from planning.online import OnlineOptions
 
     root, cfg, d = scene_and_config
     out = d / "out"
     summary = run_rehearsal(root, cfg, out, options=OnlineOptions(bridge_spacing_m=15.0), quiet=True)
+    return out, summary
+
+
+def test_rehearsal_finds_the_added_box(scene_and_config, flown):
+    from mission.evaluate import run_evaluate
+    from mission.journal import SUMMARY_KEYS
+
+    root, cfg, d = scene_and_config
+    out, summary = flown
     for key in SUMMARY_KEYS:
         assert key in summary
     for name in ("summary.json", "changes.geojson", "path.geojson", "log.jsonl", "report.html", "report/top_down.png",
@@ -85,3 +93,57 @@ def test_rehearsal_user_errors(scene_and_config, tmp_path):
     (tmp_path / "flight" / "log.jsonl").write_text("{}\n")
     with pytest.raises(RevisitError, match="not a rehearsal"):
         run_rehearsal(root, cfg, tmp_path / "flight")
+
+
+def test_replay_reproduces_the_flight_and_applies_a_new_config(scene_and_config, flown, tmp_path):
+    """``revisit replay``: the flight's frames through perception and the tracker again.
+    With the flight's own config it gives the flight's hulls; a config that changes
+    perception changes them (here: a minimum change volume above the box's)."""
+    from mission.evaluate import evaluate_result
+    from mission.journal import validate_summary
+    from mission.replay import run_replay
+
+    root, cfg, d = scene_and_config
+    src, summary = flown
+    same = run_replay(src, tmp_path / "same", quiet=True)  # scene and config: the source's
+    validate_summary(same)
+    assert same["replay_of"] == str(src) and same["replay"]["frames"] == summary["views_flown"]
+    assert same["views_flown"] == summary["views_flown"] and same["path_length_m"] == summary["path_length_m"]
+    assert [c["volume_m3"] for c in same["changes"]] == pytest.approx([c["volume_m3"] for c in summary["changes"]], rel=1e-6)
+    assert evaluate_result(tmp_path / "same", root).matches[0].iou == pytest.approx(
+        evaluate_result(src, root).matches[0].iou, abs=1e-6)
+    out = tmp_path / "same"
+    assert len(list((out / "frames").glob("*_mask.png"))) == summary["views_flown"]
+    assert (out / "report" / "top_down.png").is_file() and (out / "path.geojson").read_bytes() == (src / "path.geojson").read_bytes()
+    kinds = [json.loads(line)["kind"] for line in (out / "log.jsonl").read_text().splitlines()]
+    src_kinds = [json.loads(line)["kind"] for line in (src / "log.jsonl").read_text().splitlines()]
+    assert kinds[0] == "replay_start" and kinds.count("target_done") == src_kinds.count("target_done") >= 1
+
+    strict = yaml.safe_load(cfg.read_text())
+    strict["perception"]["min_change_volume_m3"] = 1.0e6
+    strict_path = tmp_path / "strict.yaml"
+    strict_path.write_text(yaml.safe_dump(strict))
+    none = run_replay(src, tmp_path / "strict", scene_dir=root, config=strict_path, quiet=True, report=False)
+    assert none["changes"] == [] and summary["changes"]
+
+
+def test_replay_user_errors(scene_and_config, flown, tmp_path):
+    from mission.errors import RevisitError
+    from mission.replay import run_replay
+
+    root, cfg, d = scene_and_config
+    src, _ = flown
+    with pytest.raises(RevisitError, match="not a finished result folder"):
+        run_replay(tmp_path, tmp_path / "o1", quiet=True)
+    with pytest.raises(RevisitError, match="source folder"):
+        run_replay(src, src, quiet=True)
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "log.jsonl").write_text("{}\n")
+    with pytest.raises(RevisitError, match="already holds"):
+        run_replay(src, tmp_path / "taken", quiet=True)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("perception:\n  min_change_volume_m3: lots\n")
+    from mission.config import ConfigError
+
+    with pytest.raises(ConfigError, match="min_change_volume_m3"):
+        run_replay(src, tmp_path / "o2", config=bad, quiet=True)
