@@ -95,7 +95,8 @@ def _target_to_dict(t, max_points: int = 1500) -> dict:
     return {"id": int(t.id), "kind": t.kind, "volume": float(t.volume), "updates": int(t.updates),
             "history": list(t.history)[-20:], "points": np.round(pts, 3).tolist(),
             "hull_vertices": np.round(np.asarray(t.hull_vertices, float), 4).tolist(),
-            "hull_faces": np.asarray(t.hull_faces, int).tolist(), "support": int(t.support)}
+            "hull_faces": np.asarray(t.hull_faces, int).tolist(), "support": int(t.support),
+            "seen_from": np.round(np.asarray(t.seen_from, float).reshape(-1, 3), 2).tolist()}
 
 
 def tracker_to_dict(tracker) -> dict:
@@ -114,7 +115,8 @@ def tracker_from_dict(d: dict):
             return None
         return Target(np.asarray(r["points"], float).reshape(-1, 3), np.asarray(r["hull_vertices"], float).reshape(-1, 3),
                       np.asarray(r["hull_faces"], np.int64).reshape(-1, 3), r["kind"], int(r["id"]), float(r["volume"]),
-                      int(r["updates"]), list(r["history"]), int(r.get("support", 0)))
+                      int(r["updates"]), list(r["history"]), int(r.get("support", 0)),
+                      np.asarray(r.get("seen_from", []), float).reshape(-1, 3))
 
     tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"])
     tr._next_id = int(d["next_id"])

@@ -56,13 +56,16 @@ BRIDGE = LABEL_ID["bridge"]
 class ChangeCluster:
     """A candidate change target: ``points (N, 3)`` ENU, ``kind`` 'added' | 'removed' |
     'mixed', ``volume`` of the convex hull (m^3); ``evidence``: point counts by source
-    (``t1_raised``, ``t2_added``, ``t2_dug``), ``points`` before completion and the T1
-    building objects it was completed with (``completed``), for the log."""
+    (``t1_raised``, ``t2_added``, ``t2_dug``, ``t2_uncovered``), ``points`` before
+    completion and the T1 building objects it was completed with (``completed``), for the
+    log; ``cameras`` where the views that saw it stood."""
 
     points: np.ndarray
     kind: str
     volume: float = 0.0
     evidence: dict = field(default_factory=dict)
+    cameras: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """``(K, 3)`` positions of the views it was extracted from"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -344,11 +347,13 @@ def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarra
 
 
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
-                     behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = ()) -> tuple[np.ndarray, np.ndarray]:
+                     behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = (),
+                     ignore=None) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
     points vote where T1 shows them (depth within 1.5 m + 1 %) and no new structure
     (``occluders``) stands between them and the camera, T2 points where they are not
-    behind T1. Masks are dilated by ``tolerance_px`` (pose residuals)."""
+    behind T1. Masks are dilated by ``tolerance_px`` (pose residuals). ``ignore``: a
+    function of a view giving ``(N,)`` bool, the points that view does not vote on."""
     import cv2
 
     votes = np.zeros(len(points), np.int32)
@@ -370,6 +375,8 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
         # T2 points behind T1 (uncovered ground, an excavation) lie behind T1 by nature:
         # they vote wherever they project (the T1 surface in front of them is what changed)
         seen = np.where(from_t1[idx], np.abs(d - zi) < tol, (zi < d + tol) | behind[idx])
+        if ignore is not None:
+            seen &= ~ignore(rec)[idx]
         for o, can in zip(occluders, hideable):
             c = np.flatnonzero(seen & can[idx])
             if len(c):
@@ -536,6 +543,42 @@ def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarra
     return X
 
 
+def refuted_feet(points: np.ndarray, ground: GroundModel, views: list[ViewRecord], params, cell_m: float = 1.0) -> np.ndarray:
+    """``(N,)`` bool: roof-plane ``points`` (all at one height) whose foot -- the same plan
+    point ``params.roof_foot_m`` over the terrain -- at least ``params.min_view_support`` of
+    ``views`` judge and fewer than ``params.roof_foot_support`` of those mask.
+
+    A view judges a foot it shows (in front of T1) through open air: its sight line crosses
+    the roof plane outside the roof ``points`` (their plan cells of ``cell_m``, grown by one).
+    A sight line through the roof would meet the new building, so a view cannot tell a
+    roof's foot (hidden) from open ground; one through open air shows the foot of a point
+    a facade's mask pixels put in front of the facade (``roof_plane_points``): open ground,
+    unchanged, where a real roof's foot would show its building's base."""
+    from scipy.ndimage import binary_dilation
+
+    height = float(points[:, 2].mean())
+    lo = points[:, :2].min(axis=0) - 2 * cell_m
+    ij = np.floor((points[:, :2] - lo) / cell_m).astype(np.int64)
+    occ = np.zeros(tuple(ij.max(axis=0) + 3), bool)
+    occ[ij[:, 0], ij[:, 1]] = True
+    occ = binary_dilation(occ, np.ones((3, 3), bool))
+    feet = points.copy()
+    feet[:, 2] = ground.height(points) + params.roof_foot_m
+
+    def through_roof(rec: ViewRecord) -> np.ndarray:
+        C = rec.pose.position
+        t = (C[2] - height) / np.maximum(C[2] - feet[:, 2], 1e-6)
+        X = C[:2] + t[:, None] * (feet[:, :2] - C[:2])
+        k = np.floor((X - lo) / cell_m).astype(np.int64)
+        inside = (k >= 0).all(axis=1) & (k[:, 0] < occ.shape[0]) & (k[:, 1] < occ.shape[1])
+        out = np.zeros(len(feet), bool)
+        out[inside] = occ[k[inside, 0], k[inside, 1]]
+        return out | (C[2] <= height)
+
+    v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=through_roof)
+    return (v >= min(params.min_view_support, len(views))) & (h < params.roof_foot_support * v)
+
+
 def free_space_crossings(views: list[ViewRecord], height: float, clearance_m: float) -> np.ndarray:
     """``(N, 2)`` plan positions where the sight lines of the views' triangulated T2 points
     (changed or agreeing with T1) lying at least ``clearance_m`` under ``height`` cross the
@@ -634,6 +677,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         gsrc.append(S[sel])
     if not groups:
         return []
+    cameras = np.array([rec.pose.position for rec in views], dtype=np.float64).reshape(-1, 3)
     clusters = []
     for members in _merge_groups(groups, params.merge_distance_m):
         Q = np.concatenate([groups[i] for i in members])
@@ -651,6 +695,8 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                 R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
                 v, h = view_consistency(R, np.zeros(len(R), bool), views)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
+                if len(R) and params.roof_foot_check:
+                    R = R[~refuted_feet(R, ground, views, params)]
                 if len(R) and buildings is not None:
                     free_roof = R[~buildings.over_others(R, [], radius_m=0.5)]
                     # a mask spilling onto a neighbour's roof must not carry the new roof
@@ -668,6 +714,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         # uncovered ground at ground level carries no volume; outside the old structure
         # (mask and triangulation noise) it only widens the hull
         flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
+        uncovered = int((Qs == 2).sum())  # T2 points seen through T1 (at ground level or dug)
         if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
             Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
@@ -693,9 +740,9 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             kind = "removed"
         else:
             kind = "mixed"
-        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
+        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()), "t2_uncovered": uncovered,
                     "points": int(len(Q)), "completed": completed}
-        clusters.append(ChangeCluster(full, kind, vol, evidence))
+        clusters.append(ChangeCluster(full, kind, vol, evidence, cameras))
     return clusters
 
 

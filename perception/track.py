@@ -58,6 +58,8 @@ class Target:
     history: list[str] = field(default_factory=list)
     support: int = 0
     """evidence points (``ChangeCluster.evidence['points']``) of the cluster(s) behind the hull"""
+    seen_from: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """``(K, 3)`` positions of the views whose clusters made or updated it (the latest kept)"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -149,20 +151,68 @@ def plan_width(points: np.ndarray) -> float:
 
 
 def final_targets(targets: list[Target], min_volume_m3: float, contained: float = 0.5,
-                  min_width_m: float = 0.0) -> list[Target]:
+                  min_width_m: float = 0.0, occlusion_check: bool = True) -> list[Target]:
     """The change areas a flight reports (the result folder's hulls): those of at least
     ``min_volume_m3`` and ``min_width_m`` wide in plan (a sliver is a facade's mask strip
     back-projected, not a building: measured over seven flights, 11 of 40 false hulls were
     under 4 m wide, no true one under 10 m), without one that lies mostly (``contained``)
     inside a larger one (a second track of the same change, started before the first was
-    explored). Order kept."""
+    explored), and, with ``occlusion_check``, without a 'removed' area that the views which
+    saw it saw through new structure the flight found (``hidden_by_new_structure``). Order
+    kept."""
     keep = [t for t in targets if t.volume >= min_volume_m3 and (min_width_m <= 0 or plan_width(t.hull_vertices) >= min_width_m)]
+    if occlusion_check:
+        from perception.extract import Occluder
+
+        occ = [o for t in keep if t.kind in ("added", "mixed") for o in [Occluder.from_points(t.points)] if o is not None]
+        keep = [t for t in keep if not hidden_by_new_structure(t, occ)]
     by_size = sorted(keep, key=lambda t: -t.volume)
     drop: set[int] = set()
     for i, t in enumerate(by_size):
         if any(id(b) not in drop and containment(t.points, b.points) >= contained for b in by_size[:i]):
             drop.add(id(t))
     return [t for t in keep if id(t) not in drop]
+
+
+def _cameras(*sets: np.ndarray, max_count: int = 128) -> np.ndarray:
+    """The camera positions of ``sets`` (oldest first), one per 0.5 m, the latest ``max_count``."""
+    P = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in sets]) if sets else np.zeros((0, 3))
+    if not len(P):
+        return P
+    _, last = np.unique(np.round(P[::-1] / 0.5).astype(np.int64), axis=0, return_index=True)
+    P = P[::-1][np.sort(last)][::-1]
+    return P[-max_count:]
+
+
+def hidden_by_new_structure(target: Target, occluders: list, min_hidden: float = 0.5, max_points: int = 64) -> bool:
+    """Whether a 'removed' ``target`` is an occlusion artefact: from at least ``min_hidden``
+    of the views that saw it (``Target.seen_from``), at least ``min_hidden`` of its raised
+    points lie behind new structure (``occluders``: ``perception.extract.Occluder`` of the
+    added areas, not standing on the target). A view of T1 structure that new structure
+    hides shows the new structure, and the diff mask reads the T1 structure as gone; while
+    the new structure is not yet found, extraction cannot discount those views
+    (``extract.view_consistency``'s occluders), so the check runs again over the areas the
+    whole flight found (measured on a 0.4 km^2 city: the views of the prior path beside an
+    80 m extension, before the extension was found, made 3 false 'removed' hulls of the
+    buildings behind it)."""
+    if target.kind != "removed" or not len(target.seen_from) or not occluders:
+        return False
+    P = np.asarray(target.points, float)
+    P = P[P[:, 2] > P[:, 2].min() + 2.0]
+    if len(P) > max_points:
+        P = P[np.random.default_rng(int(target.id)).choice(len(P), max_points, replace=False)]
+    if not len(P):
+        return False
+    mine = [o for o in occluders if not o.under(P, margin_m=0.0).any()]
+    if not mine:
+        return False
+    hidden_views = 0
+    for cam in target.seen_from:
+        hid = np.zeros(len(P), bool)
+        for o in mine:
+            hid |= o.hides(cam, P)
+        hidden_views += hid.mean() >= min_hidden
+    return hidden_views >= min_hidden * len(target.seen_from)
 
 
 def _support(c: ChangeCluster) -> int:
@@ -226,12 +276,14 @@ class TargetTracker:
     def done(self) -> list[Target]:
         return list(self._done)
 
-    def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0) -> Target:
+    def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0,
+              seen_from: np.ndarray | None = None) -> Target:
         pts = _thin(np.asarray(points, float))
         V, F, vol = convex_hull(pts)
         if tid is None:
             tid, self._next_id = self._next_id, self._next_id + 1
-        return Target(pts, V, F, kind, tid, vol, support=int(support))
+        return Target(pts, V, F, kind, tid, vol, support=int(support),
+                      seen_from=np.zeros((0, 3)) if seen_from is None else seen_from)
 
     def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
         iou = hull_iou(t.points, pts)
@@ -241,16 +293,17 @@ class TargetTracker:
         """The paper's rule on an associated pair."""
         if iou < self.phi:
             new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
-                             max(t.support, _support(c)))
+                             max(t.support, _support(c)), _cameras(t.seen_from, c.cameras))
             new.history = t.history + [f"union iou={iou:.2f}"]
         elif c.volume < 0.5 * t.volume and _support(c) < t.support:
             # a partial view (less than half the volume on less evidence) does not replace a
             # fuller reconstruction of the same area: the rule's 'newest is best' holds for
             # views of the whole area, not for the edge of the footprint (measured on two
             # demo flights: the added building's hull ended at a third of its volume)
-            new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"])
+            new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
+                          seen_from=_cameras(t.seen_from, c.cameras))
         else:
-            new = self._make(c.points, c.kind, t.id, _support(c))
+            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras))
             new.history = t.history + [f"replace iou={iou:.2f}"]
         new.updates = t.updates + 1
         return new
@@ -283,7 +336,7 @@ class TargetTracker:
                     self._seen[q.id] = self._frame
                     break
             else:
-                t = self._make(c.points, c.kind, support=_support(c))
+                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras))
                 t.history.append("new")
                 self._queue.append(t)
                 touched.add(t.id)
@@ -321,7 +374,7 @@ class TargetTracker:
                 # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.69)
                 stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
                 if d.id not in touched and (fuller or stronger):
-                    new = self._make(c.points, c.kind, d.id, _support(c))
+                    new = self._make(c.points, c.kind, d.id, _support(c), _cameras(d.seen_from, c.cameras))
                     new.history = d.history + [f"refine iou={iou:.2f}" + ("" if fuller else " stronger")]
                     new.updates = d.updates + 1
                     self._done[k] = new

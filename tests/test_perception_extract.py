@@ -260,3 +260,24 @@ def test_an_extension_completes_its_building(merged):
     assert hi[2] < 9.5 and hi[0] < 21.5  # not B
     for c in clusters:  # A's east wall, hidden behind the annex at T2, is inside it
         assert np.all(c.points.min(0) >= lo - 0.5) and np.all(c.points.max(0) <= hi + 0.5)
+
+
+def test_a_roof_seen_from_one_side_does_not_spill_in_front_of_its_facade():
+    """All views on the building's west side: the west facade's mask pixels back-project
+    onto the roof plane in a strip in front of it, masked in every one of them. The foot
+    check drops the strip: the ground under it is seen unchanged by the same views."""
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 25)  # x, y -10..10, 25 m high
+    roof = _roof_grid(-8, 8, -8, 8, 25.0)
+    west = [(-45.0, -12.0, 90.0, 30.0), (-45.0, 12.0, 90.0, 30.0), (-35.0, 0.0, 90.0, 30.0), (-40.0, 0.0, 0.0, 0.0)]
+    views = _views(t1, _silhouette(new), t2_changed=roof, poses=west)
+    ground = GroundModel(t1)
+    lo = {}
+    for check in (False, True):
+        (c,) = extract_changes(views, ground, DetectionParams(min_cluster_points=10, roof_foot_check=check))
+        assert c.kind == "added"
+        top = c.points[c.points[:, 2] > 20.0]
+        lo[check] = float(top[:, 0].min())
+        assert top[:, 0].max() > 8.0  # the whole roof, to the east edge, either way
+    assert lo[False] < -13.0  # the strip in front of the west facade
+    assert lo[True] > -11.5

@@ -201,3 +201,44 @@ def test_a_partial_view_on_less_evidence_does_not_replace_the_current_target():
     edge.evidence = {"points": 800}
     t = tr.update([edge], OVER)
     assert t.points[:, 1].max() < 8 and "replace" in t.history[-1]
+
+
+def _cams(x, n=4):
+    return np.array([[x, y, 120.0] for y in np.linspace(-10.0, 20.0, n)])
+
+
+@pytest.mark.parametrize("side, dropped", [("west", True), ("east", False)])
+def test_a_removal_seen_only_through_new_structure_is_dropped(side, dropped):
+    """A 60 m tall added block at x 0..10; a T1 building behind it (x 20..30) read as
+    'removed' by views from the west, whose sight lines to it pass through the block (the
+    block was not yet found when they were processed), is an occlusion artefact; the same
+    removal seen from the east, where nothing stands between, is reported."""
+    from perception.track import final_targets
+
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    cams = _cams(-40.0) if side == "west" else _cams(70.0)
+    for seed in range(2):
+        tr.update([ChangeCluster(box_points([20, 0, 0], [30, 10, 15], seed=seed), "removed", cameras=cams)], cams[0])
+    tr.finish_current()
+    tower = ChangeCluster(box_points([0, 0, 0], [10, 10, 60], seed=7), "added", cameras=_cams(5.0))
+    tr.update([tower], np.array([5.0, 5.0, 120.0]))
+    tr.finish_current()
+    removed = next(t for t in tr.done if t.kind == "removed")
+    assert len(removed.seen_from) == 4  # the two frames' views, once each
+    kept = final_targets(tr.done, min_volume_m3=10.0)
+    assert any(t is removed for t in kept) is not dropped
+    assert any(t.kind == "added" for t in kept)
+    assert [id(t) for t in final_targets(tr.done, min_volume_m3=10.0, occlusion_check=False)] == [id(t) for t in tr.done]
+
+
+def test_the_new_structure_standing_on_a_removal_does_not_hide_it():
+    """A building replaced by a taller one on the same footprint: the old one's points lie
+    under the new one, which is the change there, not an occluder of it."""
+    from perception.extract import Occluder
+    from perception.track import hidden_by_new_structure
+
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 15], seed=1), "removed", cameras=_cams(-40.0))], OVER)
+    old = tr.current
+    new = Occluder.from_points(box_points([0, 0, 0], [12, 12, 40], seed=2))
+    assert not hidden_by_new_structure(old, [new])
