@@ -46,6 +46,11 @@ class DetectionParams:
     (perception-notes: >= 85 % of unchanged points; changed points are part of 'all')"""
     range_threshold_m: float = 2.5
     """ray-range comparison: |range(T1) - range(T2)| above this is a change"""
+    vehicle_tall_m: float = 6.0
+    """T1 vehicles are 'don't care' (they move) unless a triangulated T2 point stands more
+    than this in front of or behind one along the ray (a car is under 2 m tall, a bus under
+    4; seen at 45 deg or steeper that is a range difference under 6 m): a building on a
+    former car park. The mask keeps the vehicle pixels near such points."""
     # dense check (perception.geometry.photo_consistency)
     ncc_window: int = 7
     ncc_threshold: float = 0.5

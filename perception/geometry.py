@@ -277,19 +277,22 @@ def ray_hits(scene, origins: np.ndarray, directions: np.ndarray) -> tuple[np.nda
     return ans["t_hit"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(np.int64)
 
 
-def ray_range_compare(scene, points: np.ndarray, centre: np.ndarray, face_labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ray_range_compare(scene, points: np.ndarray, centre: np.ndarray, face_labels: np.ndarray,
+                      vehicle_tall_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
     """Signed ``range(T1) - range(T2)`` ``(N,)`` along each ray from ``centre (3,)`` through
     ``points (N, 3)``: positive = T2 point in front of T1 (added / raised), negative = T1 in
     front of the T2 point (removed). Also a ``dont_care (N,)`` mask (T1 hit on water,
-    vehicles, boats, or no hit)."""
+    vehicles, boats, or no hit) -- except a T1 vehicle hit more than ``vehicle_tall_m`` from
+    the T2 point along the ray: no parked or moved vehicle makes that difference, a building
+    standing on a former car park does."""
     d = points - centre
     r2 = np.linalg.norm(d, axis=1)
     d = d / np.maximum(r2, 1e-9)[:, None]
     r1, face = ray_hits(scene, centre, d)
     miss = ~np.isfinite(r1)
     lab = np.where(miss, -1, face_labels[np.where(miss, 0, face)])
-    dont = miss | np.isin(lab, DONT_CARE_LABELS)
     diff = np.where(miss, 0.0, r1 - r2)
+    dont = miss | (np.isin(lab, DONT_CARE_LABELS) & ~((lab == LABEL_ID["vehicle"]) & (np.abs(diff) > vehicle_tall_m)))
     return diff, dont
 
 

@@ -26,11 +26,12 @@ import cv2
 import numpy as np
 
 from perception.config import DetectionParams
-from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes
+from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, extract_changes,
                                new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import Pose, backproject, photo_consistency, ray_range_compare, two_view
+from planning.config import LABEL_ID
 
 __all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
 
@@ -261,18 +262,19 @@ class ChangePerception:
         shape = gray.shape
         # geometric cue: sparse ray-range points + dense photo-consistency
         t0 = time.perf_counter()
-        changed_pts, changed_sign, changed_uv, same_pts = [], [], [], []
+        changed_pts, changed_sign, changed_uv, same_pts, tall_uv = [], [], [], [], []
         votes = []
         hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
         for fr, tv in pairs:
             if not tv.aligned:
                 continue
-            diff, dc = ray_range_compare(self.scene, tv.points, pose.position, self.t1.face_labels)
-            diff1, dc1 = ray_range_compare(self.scene, tv.points, fr.pose.position, self.t1.face_labels)
+            diff, dc = ray_range_compare(self.scene, tv.points, pose.position, self.t1.face_labels, p.vehicle_tall_m)
+            diff1, dc1 = ray_range_compare(self.scene, tv.points, fr.pose.position, self.t1.face_labels, p.vehicle_tall_m)
             thr = p.range_threshold_m
             add = (diff > thr) & (diff1 > thr) & ~dc & ~dc1
             rem = (diff < -thr) & (diff1 < -thr) & ~dc & ~dc1
             sel = add | rem
+            tall_uv.append((tv.uv2[sel & (np.minimum(np.abs(diff), np.abs(diff1)) > p.vehicle_tall_m)] + 0.5) * self.scale - 0.5)
             same_pts.append(tv.points[(np.abs(diff) < thr) & (np.abs(diff1) < thr) & ~dc & ~dc1])
             changed_pts.append(tv.points[sel])
             changed_sign.append(np.where(add[sel], 1, -1))
@@ -290,6 +292,9 @@ class ChangePerception:
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
         cuv = np.concatenate(changed_uv) if changed_uv else np.zeros((0, 2))
+        tall = np.concatenate(tall_uv) if tall_uv else np.zeros((0, 2))
+        if len(tall):  # T1 vehicles under tall new structure are no 'don't care' (ray_range_compare)
+            dont &= ~(splat(tall, shape, max(3, int(round(0.04 * shape[1])))) & (r1.label == LABEL_ID["vehicle"]))
         gmask, gstats = geometry_mask(votes, shape, p.ncc_threshold, dont, changed_uv=cuv)
         stats.update(gstats)
         stats["changed_points"] = int(len(cpts))

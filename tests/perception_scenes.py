@@ -23,7 +23,8 @@ def _texture(seed: int, n: int = 256) -> np.ndarray:
 
 
 def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> Mesh:
-    """Ground of side ``size`` (a 16 x 16 grid) plus boxes ``(cx, cy, sx, sy, h)``; UVs
+    """Ground of side ``size`` (a 16 x 16 grid) plus boxes ``(cx, cy, sx, sy, h[, label])``
+    (label name, default building); UVs
     are a planar xy projection onto one 256 px noise texture (walls streak vertically),
     roofs get a second texture so they are not uniform."""
     import trimesh
@@ -33,10 +34,11 @@ def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> 
     g = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(g.vertices, g.faces, size / 8.0))
     g.apply_translation((0, 0, -0.5))
     parts = [(g, LABEL_ID["terrain"], 0)]
-    for cx, cy, sx, sy, h in boxes:
+    for box in boxes:
+        cx, cy, sx, sy, h = box[:5]
         b = trimesh.creation.box((sx, sy, h))
         b.apply_translation((cx, cy, h / 2.0))
-        parts.append((b, LABEL_ID["building"], 1))
+        parts.append((b, LABEL_ID[box[5] if len(box) > 5 else "building"], 1))
     off = 0
     for i, (m, lab, mat) in enumerate(parts):
         verts.append(np.asarray(m.vertices, float))

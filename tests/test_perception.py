@@ -27,11 +27,11 @@ def _views(n_rows: int = 2) -> list[np.ndarray]:
     return [np.array([x, y, 70.0]) for y in ys for x in (-30.0, -15.0, 0.0, 15.0, 30.0)]
 
 
-def fly(t1, t2, views, seed: int = 0):
+def fly(t1, t2, views, seed: int = 0, params=None):
     """Capture T2 along ``views`` (nadir), report noisy poses, run perception + tracking."""
     rng = np.random.default_rng(seed)
     world = Renderer(t2, "none", Sun(azimuth_deg=200, elevation_deg=40, shadows=True))
-    cp = ChangePerception(t1, CAM, PARAMS)
+    cp = ChangePerception(t1, CAM, PARAMS if params is None else params)
     tracker = TargetTracker(phi=0.3)
     R = rotation_from_heading_tilt(0.0, 0.0)[0]
     results = []
@@ -134,3 +134,20 @@ def test_bad_frames_raise_frame_error_and_keep_the_state():
     # the flight goes on
     res = cp.process(FrameInput(6, good.rgb, good.position + np.array([12.0, 0.0, 0.0]), good.rotation))
     assert res.view_id == 6 and len(cp.frames) == n + 1
+
+
+CARS = [(x, y, 4.5, 2.2, 1.5, "vehicle") for x in (-32.0, -27.0, -22.0, -17.0) for y in (19.5, 22.5, 25.5, 28.5, 31.5)]
+
+
+@pytest.mark.parametrize("tall_m, found", [(6.0, True), (float("inf"), False)])
+def test_a_building_on_a_former_car_park_is_found_whole(tall_m, found):
+    """T1 vehicles are 'don't care' (they move), but not under a new building: T2 points
+    25 m in front of a T1 car are no parked car. With the exemption off (inf), the car
+    pixels cut the roof's masks and its triangulated points apart."""
+    t1 = box_mesh([KEPT] + CARS, size=120, jitter=0.2)
+    t2 = box_mesh([KEPT, ADDED], size=120, seed=3)
+    _, tracker, _ = fly(t1, t2, _views(2), params={**PARAMS, "vehicle_tall_m": tall_m})
+    truth = box_corners(*ADDED)
+    best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth), default=None)
+    iou = 0.0 if best is None else hull_iou(best.points, truth)
+    assert (iou > 0.6) is found
