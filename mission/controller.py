@@ -1024,7 +1024,8 @@ class MissionController:
         from perception.track import final_targets
 
         return final_targets(targets, self.cfg.perception.min_change_volume_m3,
-                             min_width_m=self.cfg.perception.min_change_width_m)
+                             min_width_m=self.cfg.perception.min_change_width_m,
+                             occlusion_check=self.cfg.perception.occlusion_check)
 
     def _write_hulls(self):
         targets = self._targets()

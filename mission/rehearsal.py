@@ -314,7 +314,8 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
     from perception.track import final_targets
 
-    targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m)
+    targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m,
+                            occlusion_check=cfg.perception.occlusion_check)
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array

@@ -202,7 +202,8 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
             progress.update(task, advance=1, info=f"targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
 
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
-    targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m)
+    targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m,
+                            occlusion_check=cfg.perception.occlusion_check)
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     if (src / "path.geojson").is_file():
