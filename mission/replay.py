@@ -168,38 +168,43 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
     total = n_frames if max_frames is None else min(n_frames, max_frames)
     progress = Progress(TextColumn("[bold blue]replay"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                         TimeElapsedColumn(), console=console, transient=False)
-    with progress:
-        task = progress.add_task("replay", total=total, info="")
-        for kind, ev in events:
-            if kind == "target_done":
-                tracker.finish_current()
-                journal.record("target_done", target_id=ev.get("target_id"), replayed=True)
-                continue
-            if done >= total:
-                break
-            fr: ReplayFrame = ev
-            try:
-                jpeg = fr.image.read_bytes()
-            except OSError as exc:
-                raise RevisitError(f"{fr.image}: frame image missing ({exc})") from None
-            tf = time.perf_counter()
-            res = None
-            try:
-                res = perception.process(FrameInput.from_jpeg(fr.view_id, jpeg, fr.position, fr.rotation, fr.timestamp))
-            except FrameError as exc:
-                errors += 1
-                journal.record("frame_error", view_id=fr.view_id, error=str(exc))
-            frame_times.append(time.perf_counter() - tf)
-            meta = {k: v for k, v in fr.meta.items() if k not in ("view_id", "seq", "files", "stats", "timings", "clusters",
-                                                                   "refined_position", "refined_rotation")}
-            if res is not None:
-                meta.update({"refined_position": res.refined_position, "refined_rotation": res.refined_rotation,
-                             "stats": {k: v for k, v in res.stats.items() if isinstance(v, (int, float, str, bool))},
-                             "timings": res.timings, "clusters": len(res.clusters)})
-            journal.write_frame(fr.view_id, fr.seq, jpeg, meta, None if res is None else res.diff_mask)
-            tracker.update(res.clusters if res is not None else [], fr.drone_position)
-            done += 1
-            progress.update(task, advance=1, info=f"targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
+    try:
+        with progress:
+            task = progress.add_task("replay", total=total, info="")
+            for kind, ev in events:
+                if kind == "target_done":
+                    tracker.finish_current()
+                    journal.record("target_done", target_id=ev.get("target_id"), replayed=True)
+                    continue
+                if done >= total:
+                    break
+                fr: ReplayFrame = ev
+                try:
+                    jpeg = fr.image.read_bytes()
+                except OSError as exc:
+                    raise RevisitError(f"{fr.image}: frame image missing ({exc})") from None
+                tf = time.perf_counter()
+                res = None
+                try:
+                    res = perception.process(FrameInput.from_jpeg(fr.view_id, jpeg, fr.position, fr.rotation, fr.timestamp))
+                except FrameError as exc:
+                    errors += 1
+                    journal.record("frame_error", view_id=fr.view_id, error=str(exc))
+                frame_times.append(time.perf_counter() - tf)
+                meta = {k: v for k, v in fr.meta.items() if k not in ("view_id", "seq", "files", "stats", "timings", "clusters",
+                                                                       "refined_position", "refined_rotation")}
+                if res is not None:
+                    meta.update({"refined_position": res.refined_position, "refined_rotation": res.refined_rotation,
+                                 "stats": {k: v for k, v in res.stats.items() if isinstance(v, (int, float, str, bool))},
+                                 "timings": res.timings, "clusters": len(res.clusters)})
+                journal.write_frame(fr.view_id, fr.seq, jpeg, meta, None if res is None else res.diff_mask)
+                tracker.update(res.clusters if res is not None else [], fr.drone_position)
+                done += 1
+                progress.update(task, advance=1, info=f"targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
+    except BaseException as exc:  # a partial folder keeps its log, closed, with the reason
+        journal.record("replay_failed", error=repr(exc), frames=done)
+        journal.close()
+        raise
 
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
     targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m,

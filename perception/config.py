@@ -102,16 +102,17 @@ class DetectionParams:
     building's hull 0.55 -> 0.86 IoU, mean 0.69 -> 0.76)"""
     roof_foot_check: bool = True
     """a roof-plane point is dropped when its foot (the plan point ``roof_foot_m`` over the
-    terrain) is seen in the recent views but not masked: under a real roof the foot is the
-    new building's base, hidden behind its facade or roof in every view (both masked); a
-    point of the strip a facade's mask pixels back-project onto, in front of the facade,
-    has open ground under it that the same views show unchanged. Unlike the roof-height
-    point, the foot is refuted by the views that see the facade too, so the strip goes even
-    when all recent views look at the building from one side"""
+    terrain), seen by the recent views through open air (their sight line crosses the roof
+    plane outside the roof's points), is not masked (``extract.refuted_feet``): a point of
+    the strip a facade's mask pixels back-project onto, in front of the facade, has open
+    ground under it that the same views show unchanged. Unlike the roof-height point, the
+    foot is refuted by the views that see the facade too, so the strip goes even when all
+    recent views look at the building from one side (measured on the demo's added
+    building: the hull ran 5 m past two walls)"""
     roof_foot_m: float = 1.0
     roof_foot_support: float = 0.5
-    """the foot must be masked in at least this fraction of the views that see it (and is
-    only judged where at least ``min_view_support`` views see it)"""
+    """the foot must be masked in at least this fraction of the views that judge it (and is
+    only judged where at least ``min_view_support`` views do)"""
     min_roof_points: int = 10
     """triangulated new-structure points a cluster needs for the roof extent (a cluster
     below ``min_cluster_points`` that has them is kept if its extent makes it up)"""

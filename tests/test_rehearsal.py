@@ -147,3 +147,14 @@ def test_replay_user_errors(scene_and_config, flown, tmp_path):
 
     with pytest.raises(ConfigError, match="min_change_volume_m3"):
         run_replay(src, tmp_path / "o2", config=bad, quiet=True)
+    # a frame image gone half-way: a clear error, and the partial folder's log says why
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(src, broken)
+    images = sorted((broken / "frames").glob("view_*_s*[0-9].jpg"))
+    images[len(images) // 2].unlink()
+    with pytest.raises(RevisitError, match="frame image missing"):
+        run_replay(broken, tmp_path / "o3", scene_dir=root, quiet=True)
+    last = json.loads((tmp_path / "o3" / "log.jsonl").read_text().splitlines()[-1])
+    assert last["kind"] == "replay_failed" and last["frames"] == len(images) // 2
