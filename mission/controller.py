@@ -1019,13 +1019,9 @@ class MissionController:
         return self.fs.flight_wall_s + (time.monotonic() - self._takeoff_wall if self._takeoff_wall else 0.0)
 
     def _targets(self):
-        t = self.tracker
-        targets = t.done + ([t.current] if t.current is not None else []) + t.queue
-        from perception.track import final_targets
+        from perception.track import reported_targets
 
-        return final_targets(targets, self.cfg.perception.min_change_volume_m3,
-                             min_width_m=self.cfg.perception.min_change_width_m,
-                             occlusion_check=self.cfg.perception.occlusion_check)
+        return reported_targets(self.tracker, self.cfg.perception)
 
     def _write_hulls(self):
         targets = self._targets()

@@ -311,11 +311,9 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         feed.close()
 
     # ---------------------------------------------------------------- results
-    targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
-    from perception.track import final_targets
+    from perception.track import reported_targets
 
-    targets = final_targets(targets, cfg.perception.min_change_volume_m3, min_width_m=cfg.perception.min_change_width_m,
-                            occlusion_check=cfg.perception.occlusion_check)
+    targets = reported_targets(tracker, cfg.perception)
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array

@@ -56,9 +56,9 @@ BRIDGE = LABEL_ID["bridge"]
 class ChangeCluster:
     """A candidate change target: ``points (N, 3)`` ENU, ``kind`` 'added' | 'removed' |
     'mixed', ``volume`` of the convex hull (m^3); ``evidence``: point counts by source
-    (``t1_raised``, ``t2_added``, ``t2_dug``, ``t2_uncovered``), ``points`` before
-    completion and the T1 building objects it was completed with (``completed``), for the
-    log; ``cameras`` where the views that saw it stood."""
+    (``t1_raised``, ``t2_added``, ``t2_dug``), ``points`` before completion and the T1
+    building objects it was completed with (``completed``), for the log; ``cameras``
+    where the views that saw it stood."""
 
     points: np.ndarray
     kind: str
@@ -714,7 +714,6 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         # uncovered ground at ground level carries no volume; outside the old structure
         # (mask and triangulation noise) it only widens the hull
         flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
-        uncovered = int((Qs == 2).sum())  # T2 points seen through T1 (at ground level or dug)
         if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
             Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
         t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
@@ -740,7 +739,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             kind = "removed"
         else:
             kind = "mixed"
-        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()), "t2_uncovered": uncovered,
+        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
                     "points": int(len(Q)), "completed": completed}
         clusters.append(ChangeCluster(full, kind, vol, evidence, cameras))
     return clusters

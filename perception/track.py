@@ -174,6 +174,16 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
     return [t for t in keep if id(t) not in drop]
 
 
+def reported_targets(tracker: "TargetTracker", config) -> list[Target]:
+    """The change areas a flight reports now: the tracker's explored, current and queued
+    areas through ``final_targets`` with the settings of ``config`` (a
+    ``mission.config.PerceptionConfig`` or any object with ``min_change_volume_m3``,
+    ``min_change_width_m`` and ``occlusion_check``)."""
+    targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    return final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
+                         occlusion_check=getattr(config, "occlusion_check", True))
+
+
 def _cameras(*sets: np.ndarray, max_count: int = 128) -> np.ndarray:
     """The camera positions of ``sets`` (oldest first), one per 0.5 m, the latest ``max_count``."""
     P = np.concatenate([np.asarray(a, float).reshape(-1, 3) for a in sets]) if sets else np.zeros((0, 3))
