@@ -91,6 +91,8 @@ class PerceptionConfig(StrictModel):
                                                     "structure the flight found is not reported (an occlusion artefact)")
     roof_foot_check: bool = Field(True, description="a new roof's extent drops the points whose foot (the terrain "
                                                     "under them) the recent views show unchanged")
+    judged_only: bool = Field(True, description="the consistency checks count a view only where one of its aligned "
+                                                "partners' images reaches (elsewhere it compared nothing)")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
     attitude_sigma_deg: float = Field(0.5, gt=0, description="reported camera attitude error (1 sigma); an alignment "

@@ -100,6 +100,13 @@ class DetectionParams:
     roof plane in a strip in front of the facade (up to h d / H wide), masked only in the
     views that see that facade (measured on the demo's recorded flight: a raised
     building's hull 0.55 -> 0.86 IoU, mean 0.69 -> 0.76)"""
+    judged_only: bool = True
+    """the consistency checks (change voxels, a new roof's extent, its feet) count a view
+    only where it could tell a change: where the T1 surface it shows lies in the image of
+    one of its aligned partners (``ViewRecord.judged``). A view without an aligned pair, or
+    a pixel no partner reaches, had nothing to compare -- its empty mask there is no
+    'unchanged' vote (measured on replays: city-632 mean IoU 0.658 -> 0.754, its 85 m
+    extended tower 0.10 -> 0.78, false hulls 6 -> 5; the demo 0.719 -> 0.750)"""
     roof_foot_check: bool = True
     """a roof-plane point is dropped when its foot (the plan point ``roof_foot_m`` over the
     terrain), seen by the recent views through open air (their sight line crosses the roof

@@ -79,7 +79,9 @@ class ViewRecord:
     T1 z-depth at ``pose``, ``t2_changed (N, 3)`` triangulated T2 points classified changed
     with ``t2_sign (N,)`` +1 in front of T1 (added) / -1 behind (removed), ``t2_same (M, 3)``
     triangulated T2 points that agree with T1 (the T1 surface is still there), ``label
-    (h, w)`` the T1 label render (-1 sky) or None."""
+    (h, w)`` the T1 label render (-1 sky) or None, ``judged (h, w) bool`` the pixels where
+    the view could tell a change -- the T1 surface there lies in an aligned partner's
+    image, or the mask holds them -- or None (everywhere)."""
 
     view_id: int
     pose: Pose
@@ -90,6 +92,7 @@ class ViewRecord:
     t2_sign: np.ndarray
     t2_same: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     label: np.ndarray | None = None
+    judged: np.ndarray | None = None
 
 
 @dataclass
@@ -348,12 +351,14 @@ def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarra
 
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
                      behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = (),
-                     ignore=None) -> tuple[np.ndarray, np.ndarray]:
+                     ignore=None, judged_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
     points vote where T1 shows them (depth within 1.5 m + 1 %) and no new structure
     (``occluders``) stands between them and the camera, T2 points where they are not
     behind T1. Masks are dilated by ``tolerance_px`` (pose residuals). ``ignore``: a
-    function of a view giving ``(N,)`` bool, the points that view does not vote on."""
+    function of a view giving ``(N,)`` bool, the points that view does not vote on.
+    ``judged_only``: a view votes only where it could tell a change (``ViewRecord.judged``:
+    a partner's image reaches the pixel); otherwise wherever it shows the point."""
     import cv2
 
     votes = np.zeros(len(points), np.int32)
@@ -377,6 +382,8 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
         seen = np.where(from_t1[idx], np.abs(d - zi) < tol, (zi < d + tol) | behind[idx])
         if ignore is not None:
             seen &= ~ignore(rec)[idx]
+        if judged_only and rec.judged is not None:
+            seen &= rec.judged[vi, ui]
         for o, can in zip(occluders, hideable):
             c = np.flatnonzero(seen & can[idx])
             if len(c):
@@ -575,7 +582,8 @@ def refuted_feet(points: np.ndarray, ground: GroundModel, views: list[ViewRecord
         out[inside] = occ[k[inside, 0], k[inside, 1]]
         return out | (C[2] <= height)
 
-    v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=through_roof)
+    v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=through_roof,
+                            judged_only=params.judged_only)
     return (v >= min(params.min_view_support, len(views))) & (h < params.roof_foot_support * v)
 
 
@@ -663,7 +671,8 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
     keep = _voxel_unique(P, S, params.voxel_m)
     P, S = P[keep], S[keep]
     votes, hits = view_consistency(P, S == 0, views, behind=S == 2,
-                                   occluders=occluders if params.new_structure_occludes else ())
+                                   occluders=occluders if params.new_structure_occludes else (),
+                                   judged_only=params.judged_only)
     ok = (votes >= min(params.min_view_support, len(views))) & (hits >= 0.6 * votes) & (hits >= 1)
     P, S = P[ok], S[ok]
     min_roof = params.min_roof_points if params.roof_extent else params.min_cluster_points
@@ -693,7 +702,8 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                                   params.range_threshold_m)
             if len(R):
                 R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
-                v, h = view_consistency(R, np.zeros(len(R), bool), views)
+                v, h = view_consistency(R, np.zeros(len(R), bool), views,
+                                        judged_only=params.judged_only)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
                 if len(R) and params.roof_foot_check:
                     R = R[~refuted_feet(R, ground, views, params)]

@@ -182,6 +182,26 @@ class ChangePerception:
                 break
         return out
 
+    def _judged(self, depth: np.ndarray, pose: Pose, partners: list[Pose], shape: tuple[int, int]) -> np.ndarray:
+        """``(h, w) bool``: the pixels whose T1 point (``depth`` at ``pose``) projects into
+        the image of at least one aligned partner (``partners``, poses relative to this
+        capture as the pairs measured them): where this view could compare. Texture and
+        occlusion do not enter: a textureless roof or a hidden street still votes
+        'unchanged' where no mask holds it (the conservative rule the masks' morphology
+        and the 80 % roof support were measured with)."""
+        judged = np.zeros(shape, bool)
+        if not partners:
+            return judged
+        X = backproject(depth, self.K_s, pose).reshape(-1, 3)
+        h, w = shape
+        for q in partners:
+            pc = q.world2cam(X)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = self.K_s[0, 0] * pc[:, 0] / pc[:, 2] + self.K_s[0, 2]
+                v = self.K_s[1, 1] * pc[:, 1] / pc[:, 2] + self.K_s[1, 2]
+            judged |= ((pc[:, 2] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).reshape(shape)
+        return judged
+
     def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
         """``f(centre) -> (h, w) bool`` or None: the pixels whose T1 point the known new
         structure (``self.occluders`` near this view) hides from a camera at ``centre`` but
@@ -263,7 +283,7 @@ class ChangePerception:
         # geometric cue: sparse ray-range points + dense photo-consistency
         t0 = time.perf_counter()
         changed_pts, changed_sign, changed_uv, same_pts, tall_uv = [], [], [], [], []
-        votes = []
+        votes, partners = [], []
         hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
         for fr, tv in pairs:
             if not tv.aligned:
@@ -284,6 +304,7 @@ class ChangePerception:
             A, B = tv.poses
             Rr = pose.rotation @ B.rotation.T
             partner = Pose(pose.position + Rr @ (A.position - B.position), Rr @ A.rotation)
+            partners.append(partner)
             ncc, _ = photo_consistency(gray, fr.gray, r1.depth, fr.record.depth, self.K_s, pose, partner,
                                        window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal,
                                        depth_tolerance_m=p.dense_depth_tolerance_m,
@@ -329,11 +350,17 @@ class ChangePerception:
             timings["matching"] += time.perf_counter() - t0
         consistent = None
         if votes:  # verified by the dense check in some partner: not a change
-            best = np.max(np.where(np.isfinite(np.stack(votes)), np.stack(votes), -np.inf), axis=0)
+            stack = np.stack(votes)
+            best = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
             consistent = best >= p.ncc_threshold
         fused = fuse(gmask, amask, dont, consistent=consistent)
+        # where this view could tell a change: its T1 surface in a partner's image (and
+        # the mask); elsewhere -- no aligned pair, beyond the partners' footprints -- it
+        # compared nothing (extract.view_consistency, judged_only)
+        judged = self._judged(r1.depth, pose, partners, shape) | fused
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign,
-                            np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label)
+                            np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label,
+                            judged)
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]

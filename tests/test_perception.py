@@ -151,3 +151,18 @@ def test_a_building_on_a_former_car_park_is_found_whole(tall_m, found):
     best = max(_targets(tracker), key=lambda t: hull_iou(t.points, truth), default=None)
     iou = 0.0 if best is None else hull_iou(best.points, truth)
     assert (iou > 0.6) is found
+
+
+def test_a_view_judges_only_where_a_partner_overlaps(changed_flight):
+    """``ViewRecord.judged``: the first frame has no partner and judges nothing beyond its
+    (empty) mask; a later one judges where its partners' images reach, the mask included."""
+    cp, _, _ = changed_flight
+    rec = cp.frames[-1].record
+    assert rec.judged is not None and rec.judged.shape == rec.mask.shape
+    assert not (rec.mask & ~rec.judged).any()
+    assert 0.5 < rec.judged.mean() < 0.95  # not the strips beyond the partners' footprints
+    t1 = box_mesh([KEPT], size=120, jitter=0.2)
+    first = ChangePerception(t1, CAM, PARAMS)
+    first.process(_good_frame())
+    r0 = first.frames[-1].record
+    assert not r0.judged.any() and not r0.mask.any()

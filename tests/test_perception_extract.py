@@ -281,3 +281,30 @@ def test_a_roof_seen_from_one_side_does_not_spill_in_front_of_its_facade():
         assert top[:, 0].max() > 8.0  # the whole roof, to the east edge, either way
     assert lo[False] < -13.0  # the strip in front of the west facade
     assert lo[True] > -11.5
+
+
+@pytest.mark.parametrize("what", ["no_pair", "no_overlap"])
+def test_views_that_could_not_compare_do_not_vote_against_a_change(what):
+    """Three more views show the new building but could tell nothing about it: one had no
+    aligned partner (the whole frame unjudged), or its partners' images did not reach the
+    building. Their empty masks are no evidence of 'unchanged': counted as votes they sink
+    the roof extent under its 80 % mask support and the removal check's 60 %."""
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 15)
+    partial = _roof_grid(-9, -3, -9, 9, 15.0)
+    views = _views(t1, _silhouette(new), t2_changed=partial)
+    blind = _views(t1, lambda pose: np.zeros((CAM.height, CAM.width), bool),
+                   poses=[(0.0, -20.0, 0.0, 0.0), (-20.0, 0.0, 0.0, 0.0), (20.0, 5.0, 0.0, 0.0)])
+    for rec in blind:
+        rec.judged = np.zeros_like(rec.mask)
+        if what == "no_overlap":  # partners overlapped only the image's left quarter (open ground there)
+            uu = np.arange(CAM.width)[None, :].repeat(CAM.height, 0)
+            rec.judged = uu < CAM.width // 8
+    ground = GroundModel(t1)
+    out = {}
+    for judged_only in (False, True):
+        (c,) = extract_changes(views + blind, ground, DetectionParams(min_cluster_points=10, judged_only=judged_only))
+        out[judged_only] = c
+    assert out[False].points[:, 0].max() < 0  # the sparse points alone: the west third
+    hi, lo = out[True].points.max(0), out[True].points.min(0)
+    assert hi[0] > 8 and hi[1] > 8 and lo[1] < -8 and hi[0] < 12  # the whole roof
