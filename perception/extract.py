@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from perception.geometry import Pose, backproject
+from perception.geometry import Pose, backproject, project_points
 from planning.config import LABEL_ID
 from planning.priors import building_groups
 
@@ -340,15 +340,6 @@ class BuildingObjects:
         return out
 
 
-def _project(points: np.ndarray, rec: ViewRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    pc = rec.pose.world2cam(points)
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = rec.K[0, 0] * pc[:, 0] / z + rec.K[0, 2]
-        v = rec.K[1, 1] * pc[:, 1] / z + rec.K[1, 2]
-    return u, v, z
-
-
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
                      behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = (),
                      ignore=None, judged_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -368,7 +359,7 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
     hideable = [np.asarray(from_t1, bool) & ~o.under(points) for o in occluders]
     for rec in views:
         h, w = rec.mask.shape
-        u, v, z = _project(points, rec)
+        u, v, z = project_points(points, rec.K, rec.pose)
         inside = (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
         idx = np.flatnonzero(inside)
         ui, vi = np.round(u[idx]).astype(int), np.round(v[idx]).astype(int)

@@ -296,6 +296,17 @@ def ray_range_compare(scene, points: np.ndarray, centre: np.ndarray, face_labels
     return diff, dont
 
 
+def project_points(points: np.ndarray, K: np.ndarray, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pinhole projection of ``points (N, 3)`` with intrinsics ``K``: ``u, v`` (pixel
+    centres at integers; NaN / inf behind the camera) and the z-depth ``z``, each ``(N,)``."""
+    pc = pose.world2cam(points)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    return u, v, z
+
+
 def backproject(depth: np.ndarray, K: np.ndarray, pose: Pose) -> np.ndarray:
     """``(H, W, 3)`` world points of a z-depth image (NaN where depth is inf)."""
     h, w = depth.shape

@@ -30,7 +30,7 @@ from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_ma
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, extract_changes,
                                new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
-from perception.geometry import Pose, backproject, photo_consistency, ray_range_compare, two_view
+from perception.geometry import Pose, backproject, photo_consistency, project_points, ray_range_compare, two_view
 from planning.config import LABEL_ID
 
 __all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
@@ -195,11 +195,8 @@ class ChangePerception:
         X = backproject(depth, self.K_s, pose).reshape(-1, 3)
         h, w = shape
         for q in partners:
-            pc = q.world2cam(X)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = self.K_s[0, 0] * pc[:, 0] / pc[:, 2] + self.K_s[0, 2]
-                v = self.K_s[1, 1] * pc[:, 1] / pc[:, 2] + self.K_s[1, 2]
-            judged |= ((pc[:, 2] > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).reshape(shape)
+            u, v, z = project_points(X, self.K_s, q)
+            judged |= ((z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).reshape(shape)
         return judged
 
     def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
