@@ -93,6 +93,12 @@ class PerceptionConfig(StrictModel):
                                                     "under them) the recent views show unchanged")
     judged_only: bool = Field(True, description="the consistency checks count a view only where one of its aligned "
                                                 "partners' images reaches (elsewhere it compared nothing)")
+    flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "
+                                                        "area's evidence; an area its views refute is not reported")
+    confirm_point_support: float = Field(0.33, gt=0, le=1, description="flight confirmation: an evidence point is "
+                                         "confirmed when at least this share of the views that judge it mask it")
+    confirm_min_share: float = Field(0.5, ge=0, le=1, description="flight confirmation: an area is reported when at "
+                                     "least this share of its judged evidence points is confirmed")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
     attitude_sigma_deg: float = Field(0.5, gt=0, description="reported camera attitude error (1 sigma); an alignment "

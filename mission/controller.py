@@ -1018,13 +1018,17 @@ class MissionController:
     def _flight_s(self) -> float:
         return self.fs.flight_wall_s + (time.monotonic() - self._takeoff_wall if self._takeoff_wall else 0.0)
 
-    def _targets(self):
-        from perception.track import reported_targets
+    def _targets(self, final: bool = False):
+        from perception.track import confirmation_log, reported_targets
 
-        return reported_targets(self.tracker, self.cfg.perception)
+        if not final:  # mid-flight: unconfirmed (the confirmation runs once, at the end)
+            return reported_targets(self.tracker, self.cfg.perception)
+        targets = reported_targets(self.tracker, self.cfg.perception, self.perception)
+        self.record("confirmation", publish=False, areas=confirmation_log(self.tracker))
+        return targets
 
-    def _write_hulls(self):
-        targets = self._targets()
+    def _write_hulls(self, final: bool = False):
+        targets = self._targets(final)
         sig = [(int(x.id), round(float(x.volume), 3)) for x in targets]
         if getattr(self, "_hull_sig", None) == sig:
             return getattr(self, "_hull_records", [])
@@ -1088,7 +1092,7 @@ class MissionController:
             segments = [np.asarray([self.home, self.home])]
         with self._jlock:
             length = self.journal.write_path(segments, self.bundle.geo)
-        records = self._write_hulls()
+        records = self._write_hulls(final)
         nbv = self.planner.step_times
         ft = self.fs.frame_times
         summary = {

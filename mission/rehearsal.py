@@ -311,9 +311,10 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         feed.close()
 
     # ---------------------------------------------------------------- results
-    from perception.track import reported_targets
+    from perception.track import confirmation_log, reported_targets
 
-    targets = reported_targets(tracker, cfg.perception)
+    targets = reported_targets(tracker, cfg.perception, perception)
+    journal.record("confirmation", areas=confirmation_log(tracker))
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array

@@ -128,7 +128,7 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
     from mission.config import dump_config, load_config
     from mission.journal import Journal, LOG_NAME
     from perception.pipeline import ChangePerception, FrameError, FrameInput
-    from perception.track import TargetTracker, reported_targets
+    from perception.track import TargetTracker, confirmation_log, reported_targets
     from planning.scene import load_bundle
 
     console = Console(stderr=True, quiet=quiet)
@@ -206,7 +206,8 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
         journal.close()
         raise
 
-    targets = reported_targets(tracker, cfg.perception)
+    targets = reported_targets(tracker, cfg.perception, perception)
+    journal.record("confirmation", areas=confirmation_log(tracker))
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     if (src / "path.geojson").is_file():

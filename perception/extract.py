@@ -66,6 +66,14 @@ class ChangeCluster:
     evidence: dict = field(default_factory=dict)
     cameras: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """``(K, 3)`` positions of the views it was extracted from"""
+    core: np.ndarray | None = None
+    """``(M, 3)`` the evidence itself: the consistent change points and roof extent before
+    the fill to the ground and the completion with T1 buildings (None: all ``points``);
+    what the flight's confirmation (``perception.confirm``) tests"""
+
+    @property
+    def evidence_points(self) -> np.ndarray:
+        return self.points if self.core is None else self.core
 
     @property
     def centroid(self) -> np.ndarray:
@@ -742,7 +750,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             kind = "mixed"
         evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
                     "points": int(len(Q)), "completed": completed}
-        clusters.append(ChangeCluster(full, kind, vol, evidence, cameras))
+        clusters.append(ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy()))
     return clusters
 
 

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from perception.config import DetectionParams
+from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
 from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, extract_changes,
                                new_structure_occluders, remember_occluders)
@@ -129,8 +130,20 @@ class ChangePerception:
         self.frames: list[_Frame] = []
         # new structure found so far (extract.Occluder): it hides T1 from later views too
         self.occluders: list[Occluder] = []
+        # every capture's mask and judged pixels, for the flight's confirmation of the
+        # change areas at the end (perception.confirm; 30 kB per capture)
+        self.flight_views: list[FlightView] = []
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
+
+    def confirm_targets(self, targets: list, params: ConfirmParams = ConfirmParams()) -> list[Confirmation]:
+        """The flight's confirmation of ``targets`` (``perception.track.Target``, their
+        ``core`` evidence) by every capture processed so far (``perception.confirm``); new
+        structure the other areas found hides what lies behind it."""
+        occ = [(i, o) for i, t in enumerate(targets) if t.kind in ("added", "mixed")
+               for o in [Occluder.from_points(t.points)] if o is not None]
+        cores = [t.core if len(t.core) else t.points for t in targets]
+        return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
 
     # ------------------------------------------------------------------ validation
     def _validate(self, f: FrameInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -372,6 +385,8 @@ class ChangePerception:
         timings["extraction"] += time.perf_counter() - t0
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))
+        if judged.any():  # a capture that compared nothing cannot vote
+            self.flight_views.append(FlightView.of(frame.view_id, pose, record.mask, judged))
         if p.new_structure_occludes:
             self.occluders = remember_occluders(self.occluders, new_structure_occluders(clusters, p.min_roof_points))
         if len(self.frames) > self.history:

@@ -60,6 +60,11 @@ class Target:
     """evidence points (``ChangeCluster.evidence['points']``) of the cluster(s) behind the hull"""
     seen_from: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """``(K, 3)`` positions of the views whose clusters made or updated it (the latest kept)"""
+    core: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """``(M, 3)`` the evidence behind the hull (``ChangeCluster.core`` of its clusters,
+    thinned), before the fill to the ground and the completion with T1 buildings"""
+    confirmation: dict | None = None
+    """the flight's votes on its evidence (``perception.confirm.Confirmation.as_dict``), once checked"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -67,7 +72,10 @@ class Target:
 
     def properties(self) -> dict:
         """What the result folder keeps of the target beside its hull (changes.geojson)."""
-        return {"kind": self.kind, "target_id": int(self.id), "support": int(self.support), "updates": int(self.updates)}
+        out = {"kind": self.kind, "target_id": int(self.id), "support": int(self.support), "updates": int(self.updates)}
+        if self.confirmation is not None:
+            out["confirmation"] = dict(self.confirmation)
+        return out
 
 
 def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -151,16 +159,23 @@ def plan_width(points: np.ndarray) -> float:
 
 
 def final_targets(targets: list[Target], min_volume_m3: float, contained: float = 0.5,
-                  min_width_m: float = 0.0, occlusion_check: bool = True) -> list[Target]:
+                  min_width_m: float = 0.0, occlusion_check: bool = True, confirm=None) -> list[Target]:
     """The change areas a flight reports (the result folder's hulls): those of at least
     ``min_volume_m3`` and ``min_width_m`` wide in plan (a sliver is a facade's mask strip
     back-projected, not a building: measured over seven flights, 11 of 40 false hulls were
     under 4 m wide, no true one under 10 m), without one that lies mostly (``contained``)
     inside a larger one (a second track of the same change, started before the first was
     explored), and, with ``occlusion_check``, without a 'removed' area that the views which
-    saw it saw through new structure the flight found (``hidden_by_new_structure``). Order
-    kept."""
+    saw it saw through new structure the flight found (``hidden_by_new_structure``), and,
+    with ``confirm`` (a callable: targets -> ``perception.confirm.Confirmation`` each, e.g.
+    ``ChangePerception.confirm_targets``), without one whose evidence the flight's views
+    refute; each checked target gets its ``confirmation``. Order kept."""
     keep = [t for t in targets if t.volume >= min_volume_m3 and (min_width_m <= 0 or plan_width(t.hull_vertices) >= min_width_m)]
+    if confirm is not None and keep:
+        checked = confirm(keep)
+        for t, c in zip(keep, checked):
+            t.confirmation = c.as_dict()
+        keep = [t for t, c in zip(keep, checked) if c.kept]
     if occlusion_check:
         from perception.extract import Occluder
 
@@ -174,14 +189,32 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
     return [t for t in keep if id(t) not in drop]
 
 
-def reported_targets(tracker: "TargetTracker", config) -> list[Target]:
+def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[Target]:
     """The change areas a flight reports now: the tracker's explored, current and queued
     areas through ``final_targets`` with the settings of ``config`` (a
     ``mission.config.PerceptionConfig`` or any object with ``min_change_volume_m3``,
-    ``min_change_width_m`` and ``occlusion_check``)."""
+    ``min_change_width_m``, ``occlusion_check`` and ``flight_confirmation``); with
+    ``perception`` (``perception.pipeline.ChangePerception``, the flight's) and
+    ``config.flight_confirmation``, confirmed by all its captures (``perception.confirm``:
+    the end of a flight; mid-flight writes leave it out)."""
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    confirm = None
+    if perception is not None and getattr(config, "flight_confirmation", False):
+        from perception.confirm import ConfirmParams
+
+        params = ConfirmParams(point_support=config.confirm_point_support, min_confirmed=config.confirm_min_share)
+        confirm = lambda ts: perception.confirm_targets(ts, params)  # noqa: E731
     return final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
-                         occlusion_check=getattr(config, "occlusion_check", True))
+                         occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
+
+
+def confirmation_log(tracker: "TargetTracker") -> list[dict]:
+    """The flight confirmation's record of every area it checked (kept or refuted), for
+    the result folder's log."""
+    targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    return [{"target_id": int(t.id), "kind": t.kind, "volume_m3": round(float(t.volume), 1),
+             "centroid_enu": [round(float(c), 2) for c in t.centroid], **t.confirmation}
+            for t in targets if t.confirmation is not None]
 
 
 def _cameras(*sets: np.ndarray, max_count: int = 128) -> np.ndarray:
@@ -287,13 +320,14 @@ class TargetTracker:
         return list(self._done)
 
     def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0,
-              seen_from: np.ndarray | None = None) -> Target:
+              seen_from: np.ndarray | None = None, core: np.ndarray | None = None) -> Target:
         pts = _thin(np.asarray(points, float))
         V, F, vol = convex_hull(pts)
         if tid is None:
             tid, self._next_id = self._next_id, self._next_id + 1
+        core = pts if core is None else _thin(np.asarray(core, float).reshape(-1, 3), max_points=20_000)
         return Target(pts, V, F, kind, tid, vol, support=int(support),
-                      seen_from=np.zeros((0, 3)) if seen_from is None else seen_from)
+                      seen_from=np.zeros((0, 3)) if seen_from is None else seen_from, core=core)
 
     def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
         iou = hull_iou(t.points, pts)
@@ -303,7 +337,8 @@ class TargetTracker:
         """The paper's rule on an associated pair."""
         if iou < self.phi:
             new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
-                             max(t.support, _support(c)), _cameras(t.seen_from, c.cameras))
+                             max(t.support, _support(c)), _cameras(t.seen_from, c.cameras),
+                             np.concatenate([t.core, c.evidence_points]))
             new.history = t.history + [f"union iou={iou:.2f}"]
         elif c.volume < 0.5 * t.volume and _support(c) < t.support:
             # a partial view (less than half the volume on less evidence) does not replace a
@@ -313,7 +348,7 @@ class TargetTracker:
             new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
                           seen_from=_cameras(t.seen_from, c.cameras))
         else:
-            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras))
+            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points)
             new.history = t.history + [f"replace iou={iou:.2f}"]
         new.updates = t.updates + 1
         return new
@@ -346,7 +381,7 @@ class TargetTracker:
                     self._seen[q.id] = self._frame
                     break
             else:
-                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras))
+                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras), core=c.evidence_points)
                 t.history.append("new")
                 self._queue.append(t)
                 touched.add(t.id)
@@ -384,7 +419,8 @@ class TargetTracker:
                 # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.69)
                 stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
                 if d.id not in touched and (fuller or stronger):
-                    new = self._make(c.points, c.kind, d.id, _support(c), _cameras(d.seen_from, c.cameras))
+                    new = self._make(c.points, c.kind, d.id, _support(c), _cameras(d.seen_from, c.cameras),
+                                     c.evidence_points)
                     new.history = d.history + [f"refine iou={iou:.2f}" + ("" if fuller else " stronger")]
                     new.updates = d.updates + 1
                     self._done[k] = new

@@ -155,6 +155,11 @@ async def test_fly_the_demo_scene_finds_what_the_rehearsal_finds(demo, tmp_path,
     assert pairs == [(k, k) for k in range(len(hf))], np.round(iou, 3)
     for a, b in zip(s["changes"], r["changes"]):
         assert np.allclose(a["centroid_enu"], b["centroid_enu"], atol=1e-3) and a["volume_m3"] == pytest.approx(b["volume_m3"])
+    # ... confirmed at the end by the same captures (perception.confirm), with the same votes
+    (cf,), (cr,) = records(out, "confirmation"), records(out_r, "confirmation")
+    assert [(a["target_id"], a["kept"], a["voted"]) for a in cf["areas"]] == \
+        [(a["target_id"], a["kept"], a["voted"]) for a in cr["areas"]]
+    assert sum(a["kept"] for a in cf["areas"]) >= len(s["changes"])
     ev_f, ev_r = evaluate_result(out, scene), evaluate_result(out_r, scene)
     assert [(m.gt_id, m.change_id) for m in ev_f.matches] == [(m.gt_id, m.change_id) for m in ev_r.matches]
     assert ev_f.detected == ev_r.detected >= 1

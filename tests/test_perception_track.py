@@ -242,3 +242,45 @@ def test_the_new_structure_standing_on_a_removal_does_not_hide_it():
     old = tr.current
     new = Occluder.from_points(box_points([0, 0, 0], [12, 12, 40], seed=2))
     assert not hidden_by_new_structure(old, [new])
+
+
+def test_targets_keep_their_evidence_apart_from_the_completion():
+    """``Target.core``: the clusters' evidence before the fill and the completion, united
+    and replaced with the hull by the same rule; what the flight's confirmation tests."""
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    roof = box_points([0, 0, 14], [10, 10, 15])  # the evidence: a roof patch ...
+    whole = np.concatenate([roof, box_points([0, 0, 0], [20, 20, 15], seed=4)])  # ... completed with its building
+    tr.update([ChangeCluster(whole, "added", core=roof)], OVER)
+    t = tr.current
+    assert len(t.core) and t.core[:, 2].min() >= 14 and t.points[:, 2].min() < 1
+    # a partial view of the other half (IoU < phi): both evidence sets
+    other = box_points([10, 0, 14], [20, 10, 15], seed=5)
+    tr.update([ChangeCluster(np.concatenate([other, box_points([10, 0, 0], [20, 10, 15], seed=6)]), "added",
+                             core=other)], OVER)
+    assert tr.current.core[:, 0].min() < 1 and tr.current.core[:, 0].max() > 19
+    # a cluster without a separate core: its points are the evidence
+    tr2 = TargetTracker(phi=0.3, min_updates=1)
+    tr2.update([ChangeCluster(roof, "added")], OVER)
+    assert len(tr2.current.core) == len(tr2.current.points)
+
+
+def test_final_targets_drop_what_the_flight_refutes():
+    from perception.confirm import Confirmation
+    from perception.track import Target, final_targets
+
+    def target(lo, hi, seed):
+        pts = box_points(lo, hi, seed=seed)
+        V, F, vol = convex_hull(pts)
+        return Target(pts, V, F, "added", seed, vol)
+
+    real, ghost = target([0, 0, 0], [20, 20, 15], 1), target([40, 0, 0], [60, 20, 15], 2)
+    asked = []
+
+    def confirm(ts):
+        asked.append([t.id for t in ts])
+        return [Confirmation(100, 90, 40, 0.9, True) if t.id == 1 else Confirmation(100, 2, 40, 0.02, False) for t in ts]
+
+    kept = final_targets([real, ghost], min_volume_m3=100.0, confirm=confirm)
+    assert [t.id for t in kept] == [1] and asked == [[1, 2]]
+    assert kept[0].properties()["confirmation"]["share"] == 0.9 and ghost.confirmation["kept"] is False
+    assert [t.id for t in final_targets([real, ghost], min_volume_m3=100.0)] == [1, 2]  # unchecked without it

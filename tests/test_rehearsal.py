@@ -56,6 +56,13 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     assert len(summary["changes"]) >= 1 and (out / summary["changes"][0]["hull"]).is_file()
     kinds = [json.loads(line)["kind"] for line in (out / "log.jsonl").read_text().splitlines()]
     assert "target_done" in kinds and kinds[-1] == "end"
+    # the flight's captures confirmed the reported area's evidence (perception.confirm)
+    (conf,) = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()
+               if json.loads(line)["kind"] == "confirmation"]
+    kept = [a for a in conf["areas"] if a["kept"]]
+    assert len(kept) >= len(summary["changes"]) and all(a["views"] >= 3 for a in kept)
+    props = [f["properties"] for f in json.loads((out / "changes.geojson").read_text())["features"]]
+    assert all(p["confirmation"]["kept"] and p["confirmation"]["voted"] >= 10 for p in props)
     assert summary["planner"]["modes"]["explore"] >= 1
     assert summary["planner"]["prior_seen_fraction"] == 1.0
     ev = run_evaluate(out, root)
