@@ -97,7 +97,7 @@ class PerceptionConfig(StrictModel):
                                                         "area's evidence; an area its views refute is not reported")
     confirm_point_support: float = Field(0.33, gt=0, le=1, description="flight confirmation: an evidence point is "
                                          "confirmed when at least this share of the views that judge it mask it")
-    confirm_min_share: float = Field(0.5, ge=0, le=1, description="flight confirmation: an area is reported when at "
+    confirm_min_share: float = Field(0.25, ge=0, le=1, description="flight confirmation: an area is reported when at "
                                      "least this share of its judged evidence points is confirmed")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")

@@ -75,7 +75,7 @@ class ConfirmParams:
     dilate_px: int = 1
     min_votes: int = 3
     point_support: float = 0.33
-    min_confirmed: float = 0.5
+    min_confirmed: float = 0.25
     min_voted: int = 10
 
 
