@@ -78,6 +78,12 @@ class ConfirmParams:
     min_confirmed: float = 0.25
     min_voted: int = 10
 
+    @classmethod
+    def from_config(cls, config) -> "ConfirmParams":
+        """From a ``mission.config.PerceptionConfig`` (``confirm_point_support``,
+        ``confirm_min_share``); the other knobs keep their defaults."""
+        return cls(point_support=float(config.confirm_point_support), min_confirmed=float(config.confirm_min_share))
+
 
 @dataclass
 class Confirmation:

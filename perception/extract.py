@@ -174,6 +174,13 @@ def new_structure_occluders(clusters: list["ChangeCluster"], min_points: int) ->
     return out
 
 
+def area_occluders(areas: list) -> list[tuple[int, Occluder]]:
+    """``(index, Occluder)`` of the change areas with new structure (kind 'added' or
+    'mixed'; anything with ``points`` and ``kind``: ``ChangeCluster``, ``track.Target``)."""
+    return [(i, o) for i, a in enumerate(areas) if a.kind in ("added", "mixed")
+            for o in [Occluder.from_points(a.points)] if o is not None]
+
+
 def _plan_overlap(lo_a: np.ndarray, hi_a: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray) -> float:
     """Overlap of two plan-view bounding boxes as a fraction of the smaller (sides of at
     least 0.5 m)."""

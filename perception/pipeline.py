@@ -28,8 +28,8 @@ import numpy as np
 from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
 from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat
-from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, extract_changes,
-                               new_structure_occluders, remember_occluders)
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_occluders,
+                               extract_changes, new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import Pose, backproject, photo_consistency, project_points, ray_range_compare, two_view
 from planning.config import LABEL_ID
@@ -140,8 +140,7 @@ class ChangePerception:
         """The flight's confirmation of ``targets`` (``perception.track.Target``, their
         ``core`` evidence) by every capture processed so far (``perception.confirm``); new
         structure the other areas found hides what lies behind it."""
-        occ = [(i, o) for i, t in enumerate(targets) if t.kind in ("added", "mixed")
-               for o in [Occluder.from_points(t.points)] if o is not None]
+        occ = area_occluders(targets)
         cores = [t.core if len(t.core) else t.points for t in targets]
         return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
 

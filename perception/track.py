@@ -177,9 +177,9 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
             t.confirmation = c.as_dict()
         keep = [t for t, c in zip(keep, checked) if c.kept]
     if occlusion_check:
-        from perception.extract import Occluder
+        from perception.extract import area_occluders
 
-        occ = [o for t in keep if t.kind in ("added", "mixed") for o in [Occluder.from_points(t.points)] if o is not None]
+        occ = [o for _, o in area_occluders(keep)]
         keep = [t for t in keep if not hidden_by_new_structure(t, occ)]
     by_size = sorted(keep, key=lambda t: -t.volume)
     drop: set[int] = set()
@@ -202,7 +202,7 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     if perception is not None and getattr(config, "flight_confirmation", False):
         from perception.confirm import ConfirmParams
 
-        params = ConfirmParams(point_support=config.confirm_point_support, min_confirmed=config.confirm_min_share)
+        params = ConfirmParams.from_config(config)
         confirm = lambda ts: perception.confirm_targets(ts, params)  # noqa: E731
     return final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
                          occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
