@@ -93,6 +93,11 @@ class PerceptionConfig(StrictModel):
                                                     "under them) the recent views show unchanged")
     judged_only: bool = Field(True, description="the consistency checks count a view only where one of its aligned "
                                                 "partners' images reaches (elsewhere it compared nothing)")
+    stereo_cue: bool = Field(False, description="dense T2-T2 stereo (semi-global matching) of each aligned pair "
+                                                "against T1 adds to the geometric mask (textureless roofs); "
+                                                "experimental, off (docs/perception.md, step 5b)")
+    stereo_sigma_px: float = Field(1.5, gt=0, description="stereo cue: a change must exceed this many pixels of "
+                                   "disparity in range, and range_threshold_m")
     flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "
                                                         "area's evidence; an area its views refute is not reported")
     confirm_point_support: float = Field(0.33, gt=0, le=1, description="flight confirmation: an evidence point is "

@@ -61,6 +61,19 @@ class DetectionParams:
     NCC: the refined absolute pose is uncertain by about a metre, and a common pose error
     misregisters the warp by f B delta / Z^2 pixels, several on a tall roof near the
     camera (measured: false 'change' on unchanged roofs); below range_threshold_m"""
+    # dense stereo (perception.geometry.stereo_range_compare)
+    stereo_cue: bool = False
+    """dense T2-T2 stereo (OpenCV semi-global matching) of each aligned pair against T1 adds
+    to the geometric mask the pixels whose stereo range lies in front of T1's in every
+    partner that gave one. Where the NCC check abstains (textureless roofs) SGM still
+    carries depth in from the edges. Off: as a mask cue it made city-632's replay worse
+    (docs/perception.md, step 5b)."""
+    stereo_sigma_px: float = 1.5
+    """stereo: a change must exceed this many pixels of disparity in range (and
+    range_threshold_m)"""
+    stereo_block: int = 5
+    stereo_scale: float = 0.5
+    """stereo: matched at this fraction of the detection scale (10x faster at 0.5)"""
     # appearance cue (perception.detect)
     cell_px: int = 32
     appearance: str = "near"

@@ -82,6 +82,38 @@ def remove_small(mask: np.ndarray, min_area: int) -> np.ndarray:
     return keep[lab]
 
 
+def stereo_mask(pairs: list[tuple[np.ndarray, np.ndarray]], threshold_m: float, sigma_px: float,
+                dont_care: np.ndarray, min_area_px: int = 60, behind: bool = False) -> np.ndarray:
+    """Change pixels of the dense stereo cue: ``pairs`` of ``(diff, resolution)`` per
+    partner (``perception.geometry.stereo_range_compare``). A pixel is changed when every
+    partner with a stereo range there differs from T1 by more than ``threshold_m`` and
+    ``sigma_px`` pixels of disparity, all the same way: in front of T1 (new structure), and
+    with ``behind`` also behind it. An opening drops the rims SGM fattens around tree
+    crowns and edges, holes are filled, components under ``min_area_px`` go, and so does
+    ``dont_care``. Why not 'behind' by default: SGM gives the pixels of i that j cannot
+    see (beside a tall building, on the side away from j) the depth of what lies behind
+    them, which reads 'removed' (measured on the demo flight's frames: two false
+    'removed' hulls, 980 and 30 840 m^3); a removed building's T1 roof and the bared
+    ground keep their texture, and the NCC check sees them."""
+    shape = pairs[0][0].shape
+    n_front = np.zeros(shape, np.int16)
+    n_behind = np.zeros(shape, np.int16)
+    have = np.zeros(shape, np.int16)
+    for diff, res in pairs:
+        ok = np.isfinite(diff)
+        tol = np.maximum(threshold_m, sigma_px * np.where(ok, res, np.inf))
+        d = np.where(ok, diff, 0.0)
+        have += ok
+        n_front += ok & (d > tol)
+        n_behind += ok & (d < -tol)
+    changed = (have > 0) & ((n_front == have) | (behind & (n_behind == have))) & ~dont_care
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    changed = cv2.morphologyEx(changed.astype(np.uint8), cv2.MORPH_OPEN, k) > 0
+    # holes inside a changed region: where the new roof stands less than the threshold
+    # above T1's tree crowns, as the geometric mask fills its own
+    return remove_small(fill_holes(changed), min_area_px)
+
+
 def geometry_mask(ncc_votes: list[np.ndarray], shape: tuple[int, int], ncc_threshold: float, dont_care: np.ndarray,
                   changed_uv: np.ndarray | None = None, unchanged_uv: np.ndarray | None = None,
                   min_area_px: int = 60) -> tuple[np.ndarray, dict]:

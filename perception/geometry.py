@@ -406,3 +406,102 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
     vis = cv2.erode(visible.astype(np.uint8), np.ones((window, window), np.uint8)) > 0
     valid = vis & ((sa > min_texture) | (sb > min_texture))
     return np.where(valid, ncc, np.nan).astype(np.float32), valid
+
+
+def stereo_range_compare(gray_i: np.ndarray, gray_j: np.ndarray, depth_i: np.ndarray, K: np.ndarray,
+                         pose_i: Pose, pose_j: Pose, block: int = 5, max_disparities: int = 256,
+                         max_canvas: float = 2.5, min_baseline_m: float = 3.0,
+                         max_axis_cos: float = 0.5, max_turn_deg: float = 10.0,
+                         scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Dense T2-T2 stereo of capture ``i`` with partner ``j`` against T1, per pixel of ``i``:
+    ``(diff (H, W), resolution (H, W))`` float32, ``diff`` = range(T1) - range(T2) along
+    the pixel's ray (positive: T2 in front of T1, added / raised; negative: removed; NaN
+    where stereo gave no depth), ``resolution`` = the range one pixel of disparity spans
+    there (``range^2 / (f B)``).
+
+    The pair (same size grey images, ``K`` their intrinsics, ``pose_j`` relative to
+    ``pose_i`` as the pair measured it) is rectified by two homographies
+    ``K Rn^T R K^-1`` onto a common camera ``Rn`` whose x axis runs along the baseline
+    (what ``cv2.stereoRectify`` does, without its crop: a diagonal baseline under
+    ``alpha=0`` zooms in 100x), then OpenCV's semi-global matcher (``StereoSGBM``, its
+    left-right check and uniqueness test) finds the disparity over the range of depths
+    T1 spans in ``i``. SGM's smoothness term carries depth across a textureless roof from
+    its edges, where the NCC check (``photo_consistency``) abstains. ``depth_i``: T1 z-depth
+    at ``pose_i``. Pairs with less than ``min_baseline_m`` of baseline, a baseline along the
+    optical axis (|cos| > ``max_axis_cos``), optical axes more than ``max_turn_deg`` apart
+    (a nadir and a tilted view: the warp stretches one image, and measured on a city flight
+    SGM then found 26 % of the pixels, with streaks, against 56-82 % for two nadir views)
+    or a rectified image ``i`` over ``max_canvas`` times its own size return all NaN.
+    ``scale < 1`` matches smaller images (``scale`` 0.5: 11 ms instead of 110 ms for a
+    400 x 300 pair) and returns the result at the input size."""
+    h, w = gray_i.shape
+    nan = np.full((h, w), np.nan, np.float32)
+    Ci, Cj = np.asarray(pose_i.position, float), np.asarray(pose_j.position, float)
+    Ri, Rj = np.asarray(pose_i.rotation, float), np.asarray(pose_j.rotation, float)
+    base = Cj - Ci
+    B = float(np.linalg.norm(base))
+    finite = np.isfinite(depth_i)
+    if B < min_baseline_m or not finite.any() or Ri[:, 2] @ Rj[:, 2] < np.cos(np.radians(max_turn_deg)):
+        return nan, nan.copy()
+    if scale != 1.0:
+        sw, sh = max(int(round(w * scale)), 16), max(int(round(h * scale)), 16)
+        sx, sy = sw / w, sh / h
+        Ks = np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]])
+        small = [cv2.resize(g, (sw, sh), interpolation=cv2.INTER_AREA) for g in (gray_i, gray_j)]
+        d_small = cv2.resize(np.where(finite, depth_i, np.inf).astype(np.float32), (sw, sh), interpolation=cv2.INTER_NEAREST)
+        out = stereo_range_compare(small[0], small[1], d_small, Ks, pose_i, pose_j, block, max_disparities, max_canvas,
+                                   min_baseline_m, max_axis_cos, max_turn_deg, 1.0)
+        return tuple(cv2.resize(a, (w, h), interpolation=cv2.INTER_NEAREST) for a in out)
+    ex = base / B
+    if max(abs(ex @ Ri[:, 2]), abs(ex @ Rj[:, 2])) > max_axis_cos:
+        return nan, nan.copy()
+    z = Ri[:, 2] + Rj[:, 2]
+    z = z - ex * (z @ ex)
+    ez = z / np.linalg.norm(z)
+    Rn = np.c_[ex, np.cross(ez, ex), ez]
+    Kinv = np.linalg.inv(K)
+    Hi, Hj = K @ Rn.T @ Ri @ Kinv, K @ Rn.T @ Rj @ Kinv
+    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], float).T
+    for H_ in (Hi, Hj):
+        if np.any((H_ @ corners)[2] <= 0):
+            return nan, nan.copy()
+    # the canvas: image i's rectified footprint (only its pixels need a disparity; the
+    # rows are epipolar lines, so j matters only within them)
+    pc = Hi @ corners
+    pc = pc[:2] / pc[2]
+    lo, hi = np.floor(pc.min(1)), np.ceil(pc.max(1))
+    cw, ch = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+    if cw * ch > max_canvas * w * h or cw <= 0 or ch <= 0:
+        return nan, nan.copy()
+    f = float(K[0, 0])
+    zmin = max(5.0, 0.5 * float(depth_i[finite].min()))
+    zmax = 1.5 * float(depth_i[finite].max())
+    dmin = int(np.floor(f * B / zmax))
+    nd = int(np.ceil(max(f * B / zmin - dmin, 16) / 16) * 16)
+    nd = min(nd, max_disparities)
+    # SGBM leaves the first minDisparity + numDisparities columns of the left image
+    # unmatched: pad the canvas on the left by as much, so every pixel of i is computed
+    lo[0] -= dmin + nd
+    cw += dmin + nd
+    shift = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]])
+    gi = cv2.warpPerspective(gray_i, shift @ Hi, (cw, ch), flags=cv2.INTER_LINEAR)
+    gj = cv2.warpPerspective(gray_j, shift @ Hj, (cw, ch), flags=cv2.INTER_LINEAR)
+    sgbm = cv2.StereoSGBM_create(minDisparity=dmin, numDisparities=nd, blockSize=block, P1=8 * block * block,
+                                 P2=32 * block * block, disp12MaxDiff=1, uniquenessRatio=10,
+                                 speckleWindowSize=50, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM)
+    disp = sgbm.compute(gi, gj).astype(np.float32) / 16.0
+    # back to the pixels of i: each pixel's rectified position, its disparity (nearest)
+    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    q = (shift @ Hi) @ np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
+    mx, my = (q[0] / q[2]).reshape(h, w).astype(np.float32), (q[1] / q[2]).reshape(h, w).astype(np.float32)
+    d = cv2.remap(disp, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    valid = d > dmin
+    # the rectified camera sits at C_i: range = |ray| * Z_rect, Z_rect = f B / d
+    xr, yr = (mx + lo[0] - K[0, 2]) / f, (my + lo[1] - K[1, 2]) / K[1, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rng2 = np.sqrt(xr * xr + yr * yr + 1.0) * (f * B / d)
+    xi, yi = (uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1]
+    rng1 = np.sqrt(xi * xi + yi * yi + 1.0) * depth_i
+    diff = np.where(valid & finite, rng1 - rng2, np.nan).astype(np.float32)
+    res = np.where(valid, rng2 * rng2 / (f * B), np.nan).astype(np.float32)
+    return diff, res

@@ -27,11 +27,13 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
-from perception.detect import appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat
+from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat,
+                              stereo_mask)
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_occluders,
                                extract_changes, new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
-from perception.geometry import Pose, backproject, photo_consistency, project_points, ray_range_compare, two_view
+from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare,
+                                stereo_range_compare, two_view)
 from planning.config import LABEL_ID
 
 __all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
@@ -292,7 +294,7 @@ class ChangePerception:
         # geometric cue: sparse ray-range points + dense photo-consistency
         t0 = time.perf_counter()
         changed_pts, changed_sign, changed_uv, same_pts, tall_uv = [], [], [], [], []
-        votes, partners = [], []
+        votes, partners, stereo = [], [], []
         hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
         for fr, tv in pairs:
             if not tv.aligned:
@@ -319,6 +321,9 @@ class ChangePerception:
                                        depth_tolerance_m=p.dense_depth_tolerance_m,
                                        hidden=hidden_from(partner.position) if hidden_from is not None else None)
             votes.append(ncc)
+            if p.stereo_cue:
+                stereo.append(stereo_range_compare(gray, fr.gray, r1.depth, self.K_s, pose, partner, block=p.stereo_block,
+                                                   scale=p.stereo_scale))
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
         cuv = np.concatenate(changed_uv) if changed_uv else np.zeros((0, 2))
@@ -327,6 +332,17 @@ class ChangePerception:
             dont &= ~(splat(tall, shape, max(3, int(round(0.04 * shape[1])))) & (r1.label == LABEL_ID["vehicle"]))
         gmask, gstats = geometry_mask(votes, shape, p.ncc_threshold, dont, changed_uv=cuv)
         stats.update(gstats)
+        consistent = None
+        if votes:  # verified by the dense check in some partner: not a change
+            stack = np.stack(votes)
+            best_ncc = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
+            consistent = best_ncc >= p.ncc_threshold
+        if stereo:
+            smask = stereo_mask(stereo, p.range_threshold_m, p.stereo_sigma_px, dont, min_area_px=60)
+            if consistent is not None:
+                smask &= ~consistent
+            stats["stereo_fraction"] = round(float(smask.mean()), 4)
+            gmask |= smask
         stats["changed_points"] = int(len(cpts))
         timings["geometry"] += time.perf_counter() - t0
         # appearance cue (the paper's I_diff): whole image ('full') or near geometric regions
@@ -357,11 +373,6 @@ class ChangePerception:
             if near is not None:
                 amask &= near
             timings["matching"] += time.perf_counter() - t0
-        consistent = None
-        if votes:  # verified by the dense check in some partner: not a change
-            stack = np.stack(votes)
-            best = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
-            consistent = best >= p.ncc_threshold
         fused = fuse(gmask, amask, dont, consistent=consistent)
         # where this view could tell a change: its T1 surface in a partner's image (and
         # the mask); elsewhere -- no aligned pair, beyond the partners' footprints -- it

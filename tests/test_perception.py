@@ -166,3 +166,16 @@ def test_a_view_judges_only_where_a_partner_overlaps(changed_flight):
     first.process(_good_frame())
     r0 = first.frames[-1].record
     assert not r0.judged.any() and not r0.mask.any()
+
+
+def test_the_stereo_cue_is_off_by_default_and_quiet_where_nothing_changed():
+    """The experimental dense-stereo cue (``stereo_cue``, docs/perception.md step 5b): off by
+    default; on, it matches the nadir pairs and marks (almost) nothing of an unchanged scene."""
+    t1 = box_mesh([KEPT, REMOVED], size=120, jitter=0.2)
+    t2 = box_mesh([KEPT, REMOVED], size=120, seed=3)
+    _, _, plain = fly(t1, t2, _views(1)[:3], seed=1)
+    assert all("stereo_fraction" not in r.stats for _, r in plain)
+    _, _, quiet = fly(t1, t2, _views(1), seed=1, params={**PARAMS, "stereo_cue": True})
+    assert all(not r.clusters for _, r in quiet)
+    stereo = [r.stats["stereo_fraction"] for _, r in quiet if "stereo_fraction" in r.stats]
+    assert len(stereo) >= 3 and max(stereo) < 0.02

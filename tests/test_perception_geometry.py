@@ -181,3 +181,62 @@ def test_dense_check_tolerates_a_common_pose_error_but_not_a_change():
     assert frac[0.0]["roof"] > 0.5 and frac[0.0]["ground"] > 0.2          # the misregistration
     assert frac[1.5]["roof"] < 0.05 and frac[1.5]["ground"] < 0.05        # tolerated
     assert frac[1.5]["added"] > 0.5                                       # the change is not
+
+
+def test_dense_stereo_sees_a_textureless_roof_the_ncc_check_cannot():
+    """An added box with a uniform roof (20 m above T1 ground): the NCC check abstains on
+    its textureless interior, the semi-global stereo carries the roof's depth in from its
+    edges; unchanged ground and the standing textured tower agree with T1; the stereo mask
+    covers the roof; a pair with no baseline gives nothing."""
+    from perception.detect import stereo_mask
+    from perception.features import to_gray
+    from perception.geometry import stereo_range_compare
+    from planning.scene import Material
+
+    cam = CameraConfig(width=320, height=240)
+    k = intrinsics_matrix(cam)
+    t1 = box_mesh([(0, 0, 20, 20, 35)], size=140)
+    t2 = box_mesh([(0, 0, 20, 20, 35), (-30, 20, 24, 20, 20)], size=140)
+    # the added box (object 2) gets a weak texture: grey levels within +-5 of 150, under the
+    # NCC check's texture floor (std 4) in a 7 px window
+    weak = cv2.GaussianBlur(np.random.default_rng(5).random((256, 256)).astype(np.float32), (0, 0), 1.5)
+    weak = (145 + 10 * (weak - weak.min()) / (weak.max() - weak.min())).astype(np.uint8)
+    t2.materials.append(Material("weak", np.ones(4, np.float32), np.repeat(weak[:, :, None], 3, 2)))
+    t2.face_material[t2.face_object == 2] = len(t2.materials) - 1
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-12.0, 4, 90]), R), Pose(np.array([6.0, 18, 90]), R)  # a diagonal baseline
+    world = Renderer(t2, "none")
+    ga, gb = (to_gray(world.render(cam, p.position, R).rgb, 1.0) for p in (a, b))
+    da, db = (Renderer(t1, "none").render(cam, p.position, R, with_rgb=False) for p in (a, b))
+    z1 = np.where(np.isfinite(da.depth), da.depth, 1e9)
+    z2 = world.render(cam, a.position, R, with_rgb=False).depth
+    added = np.isfinite(z2) & (z2 < z1 - 5.0)
+    inner = cv2.erode(added.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # the roof off its edges
+    same = cv2.erode((np.abs(z2 - z1) < 0.5).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert inner.sum() > 1500 and ga[inner].std() < 4.0  # the roof is (nearly) textureless
+
+    ncc, valid = photo_consistency(ga, gb, da.depth, db.depth, k, a, b, min_texture=4.0, normal_j=da.normal)
+    ncc_bad = (valid & (ncc < 0.5))[inner].mean()
+    assert ncc_bad < 0.5  # abstains on most of it (votes only where the warp reaches textured ground)
+
+    diff, res = stereo_range_compare(ga, gb, da.depth, k, a, b)
+    known = np.isfinite(diff)
+    assert known[inner].mean() > 0.8 and known[same].mean() > 0.5  # (the rest: outside b, or hidden from it)
+    tol = np.maximum(2.5, 1.5 * res)
+    assert (diff[inner & known] > tol[inner & known]).mean() > 0.85            # in front of T1: added
+    assert (np.abs(diff[same & known]) <= tol[same & known]).mean() > 0.95     # ground and tower agree
+    m = stereo_mask([(diff, res)], 2.5, 1.5, np.zeros_like(added))
+    assert m[inner].mean() > 0.85 and m[same].mean() < 0.03
+    # T2 behind T1 (a removal, or pixels j cannot see) counts only when asked for
+    gone = [(np.where(known, -10.0, np.nan).astype(np.float32), res)]
+    assert not stereo_mask(gone, 2.5, 1.5, np.zeros_like(added)).any()
+    assert stereo_mask(gone, 2.5, 1.5, np.zeros_like(added), behind=True)[known].mean() > 0.9
+    # matched at half the size: the same finding
+    half, hres = stereo_range_compare(ga, gb, da.depth, k, a, b, scale=0.5)
+    assert half.shape == diff.shape and (half[inner] > np.maximum(2.5, 1.5 * hres[inner])).mean() > 0.8
+    # no baseline, along the optical axis, or a tilted partner: nothing
+    assert np.isnan(stereo_range_compare(ga, ga, da.depth, k, a, a)[0]).all()
+    up = Pose(a.position + [0.0, 0.0, 20.0], R)
+    assert np.isnan(stereo_range_compare(ga, gb, da.depth, k, a, up)[0]).all()
+    tilted = Pose(b.position, rotation_from_heading_tilt(90.0, 30.0)[0])
+    assert np.isnan(stereo_range_compare(ga, gb, da.depth, k, a, tilted)[0]).all()
