@@ -423,16 +423,16 @@ def stereo_range_compare(gray_i: np.ndarray, gray_j: np.ndarray, depth_i: np.nda
     ``pose_i`` as the pair measured it) is rectified by two homographies
     ``K Rn^T R K^-1`` onto a common camera ``Rn`` whose x axis runs along the baseline
     (what ``cv2.stereoRectify`` does, without its crop: a diagonal baseline under
-    ``alpha=0`` zooms in 100x), then OpenCV's semi-global matcher (``StereoSGBM``, its
+    ``alpha=0`` zoomed in 140x on a city pair), then OpenCV's semi-global matcher (``StereoSGBM``, its
     left-right check and uniqueness test) finds the disparity over the range of depths
     T1 spans in ``i``. SGM's smoothness term carries depth across a textureless roof from
     its edges, where the NCC check (``photo_consistency``) abstains. ``depth_i``: T1 z-depth
     at ``pose_i``. Pairs with less than ``min_baseline_m`` of baseline, a baseline along the
     optical axis (|cos| > ``max_axis_cos``), optical axes more than ``max_turn_deg`` apart
     (a nadir and a tilted view: the warp stretches one image, and measured on a city flight
-    SGM then found 26 % of the pixels, with streaks, against 56-82 % for two nadir views)
+    SGM then found 26 % of the pixels, with streaks; two nadir views 27-82 %, by overlap)
     or a rectified image ``i`` over ``max_canvas`` times its own size return all NaN.
-    ``scale < 1`` matches smaller images (``scale`` 0.5: 11 ms instead of 110 ms for a
+    ``scale < 1`` matches smaller images (``scale`` 0.5: 11 ms instead of 70-120 ms for a
     400 x 300 pair) and returns the result at the input size."""
     h, w = gray_i.shape
     nan = np.full((h, w), np.nan, np.float32)
