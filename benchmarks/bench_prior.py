@@ -14,7 +14,7 @@ built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
         [--spacing 3.0] [--min-observers 1] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
-        [--scene 0.8=out/scenes/city-900] [--repeat 3] [--improve]
+        [--scene 0.8=out/scenes/city-900] [--repeat 3] [--improve] [--ilp]
 
 Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
 probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
@@ -136,6 +136,30 @@ def lp_bound(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[floa
     return float("nan"), "constraint generation did not converge"
 
 
+def ilp_bounds(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[float, float, str]:
+    """The integer set cover on the same rows as ``lp_bound``: one HiGHS MILP
+    (scipy.optimize.milp) with a time limit. Returns (lower bound, best cover found, status):
+    HiGHS's dual bound and the size of its incumbent. With min_observers > 1 the LP bound has a
+    large integrality gap (a sample seen by >= k stations is covered by x = 1/k on each), so
+    the incumbent tells how far the removal is from a cover that exists."""
+    from scipy import sparse
+    from scipy.optimize import Bounds, LinearConstraint, milp
+
+    a = sparse.csr_matrix(a, dtype=np.float64)
+    a.data[:] = 1.0
+    if rows is not None and len(rows) == a.shape[0]:
+        a = a[np.asarray(rows, bool)]
+    a = a[np.diff(a.indptr) > 0]
+    u = a.shape[1]
+    res = milp(np.ones(u), constraints=LinearConstraint(a, lb=1.0), integrality=np.ones(u), bounds=Bounds(0, 1),
+               options={"time_limit": float(time_limit), "presolve": True})
+    if res.x is None:
+        return float("nan"), float("nan"), f"status {res.status}: {res.message}"
+    bound = getattr(res, "mip_dual_bound", None)
+    lower = float(res.fun if bound is None or bound != bound else bound)
+    return lower, float(np.round(res.x).sum()), "optimal" if res.status == 0 else "time limit"
+
+
 def realtime_step(mesh: Mesh, cfg, path) -> None:
     """Time of the calls the online planner makes per step: hull samples (q = 1), real-time
     candidate views (5 m radius) around a 30 x 30 x 25 m target at the scene centre, and
@@ -210,6 +234,12 @@ def report(area, source, mesh, path, wall, label, args) -> float:
             ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
             print(f"  [{label}] LP lower bound {bound:.1f} units on {what} ({status}, "
                   f"{time.perf_counter() - t1:.1f}s): chosen / bound = {ratio:.3f}")
+            if args.ilp and rows is not None:
+                t1 = time.perf_counter()
+                lo, best, status = ilp_bounds(path.units, args.lp_time, rows)
+                print(f"  [{label}] integer set cover on {what} (HiGHS MILP): lower bound {lo:.1f}, best cover found {best:.0f} "
+                      f"({status}, {time.perf_counter() - t1:.1f}s): chosen / best cover = {st['units_kept'] / best:.3f}, "
+                      f"chosen / lower bound = {st['units_kept'] / lo:.3f}")
     return wall
 
 
@@ -221,6 +251,8 @@ def main() -> None:
     ap.add_argument("--min-observers", type=int, default=None,
                     help="planning.min_observers (default: the config's; 1 = every observable sample is a hard constraint)")
     ap.add_argument("--no-lp", action="store_true", help="skip the LP lower bound")
+    ap.add_argument("--ilp", action="store_true",
+                    help="also solve the integer set cover on the constrained samples (HiGHS MILP, --lp-time limit)")
     ap.add_argument("--lp-time", type=float, default=120.0, help="HiGHS time limit per city (s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--method", choices=["fast", "culled", "exact"], default="culled")

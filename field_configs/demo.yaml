@@ -12,6 +12,7 @@ planning:
   safe_height_m: 120.0
   sample_spacing_m: 3.0
   prior_radius_m: 15.0
+  min_observers: 20   # samples fewer candidate stations see are not a hard coverage constraint (docs/planning.md)
   realtime_radius_m: 5.0
   max_range_m: 300.0
   max_incidence_deg: 75.0

@@ -1120,6 +1120,7 @@ class MissionController:
             "planner": {"modes": self.planner.mode_counts,
                         "explored": [{k: v for k, v in e.items() if k != "hull"} for e in self.planner.explored],
                         "prior_seen_fraction": round(self.planner.prior_seen_fraction, 4),
+                        "prior_seen_fraction_all": round(self.planner.prior_seen_fraction_all, 4),
                         "prior_path_length_m": round(float(self.prior.length), 2),
                         "prior_stops": int(self.prior.stop_positions.shape[0])},
         }

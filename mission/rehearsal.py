@@ -339,6 +339,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     if planner is not None:
         summary["planner"] = {"modes": planner.mode_counts, "explored": [{k: v for k, v in e.items() if k != "hull"} for e in planner.explored],
                               "prior_seen_fraction": round(planner.prior_seen_fraction, 4),
+                              "prior_seen_fraction_all": round(planner.prior_seen_fraction_all, 4),
                               "prior_path_length_m": round(float(prior_path.length), 2),
                               "prior_stops": int(prior_path.stop_positions.shape[0])}
         (out / "planner_state.json").write_text(json.dumps(planner.to_dict()))

@@ -100,7 +100,7 @@ class PlanningConfig(StrictModel):
     top_k: int = Field(10, ge=1, description="Sec. 6: K best candidates, then the one nearest the drone")
     phi: float = Field(0.3, gt=0, lt=1, description="Sec. 5: IoU threshold of the target merge rule")
     tsp_time_limit_s: float = Field(2.0, gt=0, description="OR-Tools guided local search time limit")
-    min_observers: int = Field(5, ge=1, description="prior path: samples seen by fewer candidate stations are not a hard coverage constraint (1 = strict)")
+    min_observers: int = Field(20, ge=1, description="prior path: samples seen by fewer candidate stations are not a hard coverage constraint (1 = strict; docs/planning.md)")
     local_improvement: bool = Field(False, description="prior path: 2-for-1 swaps after the greedy removal (step 6 of planning.prior_path; fewer stations, less overlap for perception)")
     seed: int = Field(0, description="seed of the Poisson-disk sampler")
     priors: PriorsConfig = Field(default_factory=PriorsConfig)

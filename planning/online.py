@@ -149,6 +149,7 @@ class OnlineOptions:
     prior_gain_pool: int = 2  #: prior term evaluated for this many x K candidates
     bridge_spacing_m: float | None = 40.0
     min_unseen_samples: int = 1  #: Algorithm 1: a prior stop is flown if it sees >= this many unseen samples
+    unseen_constrained_only: bool = True  #: Algorithm 1's 'unseen samples': the prior path's constrained ones (its coverage constraint)
     pad_limit_m: float | None = None
 
 
@@ -185,6 +186,10 @@ class OnlinePlanner:
         ns = len(self.samples)
         self.n_prior = np.zeros(ns, np.int64)  # n_i of prior samples
         self.q_prior = np.asarray(self.samples.prior, dtype=np.float64)
+        # the samples whose being unseen keeps a prior stop in the path (Algorithm 1): the prior
+        # path's hard coverage constraint (planning.prior_path, min_observers)
+        con = np.asarray(getattr(prior_path, "constrained", np.zeros(0, bool)), bool).reshape(-1)
+        self._must_see = con if (self.opt.unseen_constrained_only and len(con) == ns) else None
         # decimated S_prior for real-time views' prior term
         stride = max(1, int(self.opt.prior_gain_stride))
         self._coarse = np.arange(0, ns, stride)
@@ -443,7 +448,10 @@ class OnlinePlanner:
         """Does stop ``s`` see a sample no visited view has seen (Algorithm 1's test)?"""
         self._prior_rows([s])
         idx, _ = self.stop_rows[s]
-        return int(np.count_nonzero(self.n_prior[idx] == 0)) >= max(1, self.opt.min_unseen_samples)
+        unseen = self.n_prior[idx] == 0
+        if self._must_see is not None:
+            unseen &= self._must_see[idx]
+        return int(np.count_nonzero(unseen)) >= max(1, self.opt.min_unseen_samples)
 
     def _retour(self) -> None:
         """Sec. 6 last paragraph: open-path TSP over the prior stops that still see unseen
@@ -595,11 +603,23 @@ class OnlinePlanner:
     # ------------------------------------------------------------------ reporting
     @property
     def prior_seen_fraction(self) -> float:
-        """Fraction of prior samples seen (among those any prior stop sees)."""
+        """Fraction of prior samples seen, among those any prior stop sees and (with
+        ``unseen_constrained_only``) the prior path's hard coverage constraint covers: the
+        samples Algorithm 1 keeps flying for. 1.0 at the end of a complete flight."""
+        return self._seen_fraction(self._must_see)
+
+    @property
+    def prior_seen_fraction_all(self) -> float:
+        """Fraction of all prior samples that any prior stop sees which were seen."""
+        return self._seen_fraction(None)
+
+    def _seen_fraction(self, among: np.ndarray | None) -> float:
         cov = np.zeros(len(self.samples), bool)
         for s in range(self.n_prior_stops):
             if self.stop_rows[s] is not None:
                 cov[self.stop_rows[s][0]] = True
+        if among is not None:
+            cov &= among
         return float((self.n_prior[cov] > 0).mean()) if cov.any() else 1.0
 
     def remaining_prior(self) -> list[int]:

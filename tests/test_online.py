@@ -164,3 +164,29 @@ def test_bad_target_is_a_clear_error():
 
     with pytest.raises(ValueError, match="at least 4"):
         TargetArrays(points=np.zeros((2, 3)), hull_vertices=np.zeros((2, 3)))
+
+
+def test_a_prior_stop_is_flown_only_for_samples_the_prior_path_must_cover(world):
+    """Algorithm 1's 'unseen samples' are the prior path's hard coverage constraint
+    (``PriorPath.constrained``, min_observers): a stop whose constrained samples were all seen
+    is erased even if it would glimpse some unconstrained sample first."""
+    import dataclasses
+
+    from planning.online import OnlineOptions, OnlinePlanner
+
+    bundle, cfg, cam, paths = world
+    path, rig = paths["five"]
+    # constrain only the western half: eastern stops have nothing they must see
+    west = dataclasses.replace(path, constrained=path.samples.points[:, 0] < 0.0)
+    flown = {}
+    for only in (True, False):
+        p = OnlinePlanner(west, bundle.t1.raycasting_scene(), cfg, cam, rig,
+                          OnlineOptions(bridge_spacing_m=None, unseen_constrained_only=only))
+        stops, _ = _fly(p, None, detect_after=10**9)
+        flown[only] = {v.stop for v in stops}
+        assert p.prior_seen_fraction == 1.0  # every sample the rule keeps flying for was seen
+        if only:
+            seen_all = p.prior_seen_fraction_all
+    assert flown[True] < flown[False]  # a strict subset: fewer stops, none new
+    assert seen_all < 1.0  # what it skipped: unconstrained samples only the erased stops saw
+    assert p.prior_seen_fraction_all == 1.0  # the old rule (any unseen sample) saw them all
