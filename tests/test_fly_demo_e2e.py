@@ -59,6 +59,10 @@ def demo(tmp_path_factory):
     c = yaml.safe_load((ROOT / "field_configs" / "demo.yaml").read_text())
     c["camera"].update(width=WIDTH, height=WIDTH * 3 // 4)
     c["perception"]["detect_scale"] = 1.0
+    # at 320 px (~0.5 m per pixel) the default prior path (min_observers 20: 35 stops) gives
+    # perception one change on this scene; the denser path of min_observers 5 gives it more, so
+    # the comparison below has several changes to compare (it tests fly = rehearse, not recall)
+    c["planning"]["min_observers"] = 5
     # the rehearsal's take-off point, so both start from the same home (sitl-lite puts its
     # home there too: mission.sitl.emulator._home_from)
     c["vehicle"]["home_enu"] = [float(v) for v in default_home(load_bundle(scene, with_t2=False).t1)]
