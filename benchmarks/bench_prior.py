@@ -103,20 +103,27 @@ def city_mesh(area_km2: float, seed: int, scenes: dict[float, str] | None = None
     return load_bundle(tmp / "city", with_t2=False, with_changes=False).t1, "synth_bundle"
 
 
+def cover_rows(a, rows: np.ndarray | None = None):
+    """The binary CSR pattern of ``a (N, U)`` restricted to the samples ``rows`` (bool, default
+    all), without the rows no unit sees: the constraint matrix of the set cover."""
+    from scipy import sparse
+
+    a = sparse.csr_matrix(a, dtype=np.float64)
+    a.data[:] = 1.0
+    if rows is not None and len(rows) == a.shape[0]:
+        a = a[np.asarray(rows, bool)]
+    return a[np.diff(a.indptr) > 0]
+
+
 def lp_bound(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[float, str]:
     """Set-cover LP lower bound on the units of ``a (N, U)`` that cover the samples ``rows``
     (bool, default all; rows with no unit dropped). Solved by constraint generation: the LP
     over a subset of the rows (the samples seen by the fewest units) is a lower bound; its
     solution is checked against every row and the violated rows are added until none is
     (then it is the optimum of the full LP). Much faster than one HiGHS call on ~10^5 rows."""
-    from scipy import sparse
     from scipy.optimize import linprog
 
-    a = sparse.csr_matrix(a, dtype=np.float64)
-    a.data[:] = 1.0
-    if rows is not None and len(rows) == a.shape[0]:
-        a = a[np.asarray(rows, bool)]
-    a = a[np.diff(a.indptr) > 0]
+    a = cover_rows(a, rows)
     u = a.shape[1]
     nnz = np.diff(a.indptr)
     active = np.zeros(a.shape[0], bool)
@@ -142,14 +149,9 @@ def ilp_bounds(a, time_limit: float, rows: np.ndarray | None = None) -> tuple[fl
     HiGHS's dual bound and the size of its incumbent. With min_observers > 1 the LP bound has a
     large integrality gap (a sample seen by >= k stations is covered by x = 1/k on each), so
     the incumbent tells how far the removal is from a cover that exists."""
-    from scipy import sparse
     from scipy.optimize import Bounds, LinearConstraint, milp
 
-    a = sparse.csr_matrix(a, dtype=np.float64)
-    a.data[:] = 1.0
-    if rows is not None and len(rows) == a.shape[0]:
-        a = a[np.asarray(rows, bool)]
-    a = a[np.diff(a.indptr) > 0]
+    a = cover_rows(a, rows)
     u = a.shape[1]
     res = milp(np.ones(u), constraints=LinearConstraint(a, lb=1.0), integrality=np.ones(u), bounds=Bounds(0, 1),
                options={"time_limit": float(time_limit), "presolve": True})
