@@ -218,6 +218,10 @@ def agreement(a, b) -> dict[str, float]:
             "only_fast": (bb > ab).nnz, "obs_base_only": int((oa & ~ob).sum()), "obs_fast_only": int((ob & ~oa).sum())}
 
 
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.3f}" if b == b and b > 0 else "n/a"
+
+
 def report(area, source, mesh, path, wall, label, args) -> float:
     st, tm = path.stats, path.timings
     print(f"  [{label}] samples {st['samples']} (observable {st['observable']}, covered {st['covered']}), "
@@ -240,8 +244,8 @@ def report(area, source, mesh, path, wall, label, args) -> float:
                 t1 = time.perf_counter()
                 lo, best, status = ilp_bounds(path.units, args.lp_time, rows)
                 print(f"  [{label}] integer set cover on {what} (HiGHS MILP): lower bound {lo:.1f}, best cover found {best:.0f} "
-                      f"({status}, {time.perf_counter() - t1:.1f}s): chosen / best cover = {st['units_kept'] / best:.3f}, "
-                      f"chosen / lower bound = {st['units_kept'] / lo:.3f}")
+                      f"({status}, {time.perf_counter() - t1:.1f}s): chosen / best cover = {_ratio(st['units_kept'], best)}, "
+                      f"chosen / lower bound = {_ratio(st['units_kept'], lo)}")
     return wall
 
 
