@@ -237,9 +237,8 @@ def report(area, source, mesh, path, wall, label, args) -> float:
                            (None, "all observable samples")):
             t1 = time.perf_counter()
             bound, status = lp_bound(path.units, args.lp_time, rows)
-            ratio = st["units_kept"] / bound if bound == bound and bound > 0 else float("nan")
             print(f"  [{label}] LP lower bound {bound:.1f} units on {what} ({status}, "
-                  f"{time.perf_counter() - t1:.1f}s): chosen / bound = {ratio:.3f}")
+                  f"{time.perf_counter() - t1:.1f}s): chosen / bound = {_ratio(st['units_kept'], bound)}")
             if args.ilp and rows is not None:
                 t1 = time.perf_counter()
                 lo, best, status = ilp_bounds(path.units, args.lp_time, rows)

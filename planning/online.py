@@ -25,7 +25,9 @@ Algorithm 1 (planning half), per call of ``next_view``:
      (nearest queued) target with ``set_target``.
   2. otherwise, Algorithm 1's last loop: the next remaining prior stop (in tour order, or
      the nearest to the current position with ``prior_order='nearest'``) that still sees a
-     sample no visited view has seen; stops that see nothing new are erased.
+     sample no visited view has seen; stops that see nothing new are erased. 'Sample' here
+     is one the prior path must cover (``PriorPath.constrained``, ``min_observers``) unless
+     ``unseen_constrained_only`` is off.
   3. after an exploration, once no target is left (Sec. 6, last paragraph): the prior stops
      that still see unseen samples are re-toured with an open-path TSP from the current
      position (``planning.tour.open_path``), and step 2 follows that tour.
@@ -445,7 +447,8 @@ class OnlinePlanner:
 
     # ------------------------------------------------------------------ Algorithm 1
     def _useful(self, s: int) -> bool:
-        """Does stop ``s`` see a sample no visited view has seen (Algorithm 1's test)?"""
+        """Does stop ``s`` see a sample no visited view has seen (Algorithm 1's test; among the
+        constrained samples with ``unseen_constrained_only``)?"""
         self._prior_rows([s])
         idx, _ = self.stop_rows[s]
         unseen = self.n_prior[idx] == 0

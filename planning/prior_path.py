@@ -34,14 +34,15 @@ stations observe (default 20). This is our reading of the paper's stop 'or furth
 would ... significantly reduce the overall changeability': a sample that only a few candidate
 positions glimpse (through a gap between buildings, under a canopy edge, low on a wall in a
 narrow street) would each pin a station of its own. At the safe height of 120 m and the
-15 m Poisson radius the median observable sample is seen by ~126-129 candidate stations. Measured (same
-visibility matrices; docs/planning.md): on the demo scene full coverage of every observable
-sample keeps 205 stations, min_observers = 5 keeps 75 and 20 keeps 39 (98.6 % -> 97.7 % of
-the observable samples covered, 99.3 % -> 98.3 % prior-weighted); on the 0.81 km^2 city
-508 -> 266 stations, tour 20.1 -> 13.5 km. Live closed loops found the same changes with
-fewer views (demo 346 -> 264-269 views, 0.4 km^2 city 1349 -> 939). ``min_observers`` counts
-candidate stations, so it scales with their density: lower it with the safe height (the
-footprint shrinks as h^2) or raise it with a finer Poisson radius. ``min_observers = 1`` is the strict rule.
+15 m Poisson radius the median observable sample is seen by ~126-129 candidate stations.
+Measured (same visibility matrices; docs/planning.md): on the demo scene full coverage of
+every observable sample keeps 205 stations, min_observers = 5 keeps 75 and 20 keeps 39
+(98.6 % -> 97.7 % of the observable samples covered, 99.3 % -> 98.3 % prior-weighted); on
+the 0.81 km^2 city 508 -> 266 stations, tour 20.1 -> 13.5 km. Live closed loops flew 22-38 %
+fewer views; on the 0.81 km^2 city they lost its weakest change (docs/planning.md).
+``min_observers`` counts candidate stations, so it scales with their density: lower it with
+the safe height (the footprint shrinks as h^2) or raise it with a finer Poisson radius.
+``min_observers = 1`` is the strict rule.
 
 Rigs. 'gimbal': the unit of removal is a view and each chosen view is its own stop (the
 gimbal turns between views at one position; such stops are 0 m apart in the tour).
