@@ -104,6 +104,9 @@ class PerceptionConfig(StrictModel):
                                          "confirmed when at least this share of the views that judge it mask it")
     confirm_min_share: float = Field(0.25, ge=0, le=1, description="flight confirmation: an area is reported when at "
                                      "least this share of its judged evidence points is confirmed")
+    refute_after_views: int = Field(4, ge=0, description="mid-flight: once this many exploration stops have been "
+                                    "spent on a change area, the captures so far vote on it (the flight "
+                                    "confirmation's rule) and an area they refute is explored no further; 0 = off")
     vegetation_evidence: bool = Field(False, description="T1 vegetation inside a mask counts as removal evidence")
     bridge_evidence: bool = Field(False, description="T1 bridge surface inside a mask counts as removal evidence")
     attitude_sigma_deg: float = Field(0.5, gt=0, description="reported camera attitude error (1 sigma); an alignment "

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from mission.errors import RevisitError
+from mission.refutation import refute_step
 from mission.upload import SegmentStop, SegmentUploader, build_segment, gimbal_pitch, yaw_error
 
 log = logging.getLogger("revisit.controller")
@@ -999,6 +1000,8 @@ class MissionController:
         rec["planned"] = pv.to_record()
         self.record("view", publish=False, **rec)
         for ev in events:
+            self._target_done(ev)
+        for ev in refute_step(self.tracker, self.planner, self.perception, self.cfg.perception, self.record):
             self._target_done(ev)
         nxt = self._next_view()  # also on the way home: a resumed flight starts there
         self._write_hulls()

@@ -129,6 +129,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mission.journal import Journal
+    from mission.refutation import refute_step
     from perception.pipeline import ChangePerception, FrameError, FrameInput
     from perception.track import TargetTracker
     from planning.online import OnlinePlanner
@@ -290,6 +291,8 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
                 rec["planned"] = sp.planned.to_record()
                 journal.record("view", **rec)
                 for ev in events:
+                    _target_done(ev)
+                for ev in refute_step(tracker, planner, perception, cfg.perception, journal.record):
                     _target_done(ev)
             else:
                 journal.record("view", **rec)

@@ -138,12 +138,15 @@ class ChangePerception:
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
 
-    def confirm_targets(self, targets: list, params: ConfirmParams = ConfirmParams()) -> list[Confirmation]:
+    def confirm_targets(self, targets: list, params: ConfirmParams = ConfirmParams(),
+                        first: int | None = None) -> list[Confirmation]:
         """The flight's confirmation of ``targets`` (``perception.track.Target``, their
         ``core`` evidence) by every capture processed so far (``perception.confirm``); new
-        structure the other areas found hides what lies behind it."""
+        structure the other areas found hides what lies behind it. ``first``: confirm only
+        the first that many targets (the others still hide what lies behind them)."""
         occ = area_occluders(targets)
-        cores = [t.core if len(t.core) else t.points for t in targets]
+        chosen = targets if first is None else targets[:first]
+        cores = [t.core if len(t.core) else t.points for t in chosen]
         return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
 
     # ------------------------------------------------------------------ validation

@@ -208,6 +208,27 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
                          occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
 
 
+def refute_current(tracker: "TargetTracker", perception, config, explore_views: int):
+    """Mid-flight refutation of the area being explored (not in the paper): once
+    ``explore_views`` exploration stops have been spent on ``tracker.current`` (at least
+    ``config.refute_after_views``, 0 = off), every capture so far votes on its evidence with
+    the rule of the flight confirmation (``perception.confirm``: ``confirm_point_support``,
+    ``confirm_min_share``; the other areas' new structure hides what lies behind it).
+    Returns the ``Confirmation`` when the votes refute the area -- the planner may stop
+    exploring it -- else None. Refuting needs evidence (``min_voted`` judged points): an
+    area no capture could judge is never refuted. The end of the flight confirms every area
+    again, this one included, over all the captures."""
+    after = int(getattr(config, "refute_after_views", 0) or 0)
+    t = tracker.current
+    if t is None or perception is None or after <= 0 or explore_views < after \
+            or not getattr(config, "flight_confirmation", False):
+        return None
+    from perception.confirm import ConfirmParams
+
+    conf = perception.confirm_targets([t] + tracker.done + tracker.queue, ConfirmParams.from_config(config), first=1)[0]
+    return None if conf.kept else conf
+
+
 def confirmation_log(tracker: "TargetTracker") -> list[dict]:
     """The flight confirmation's record of every area it checked (kept or refuted), for
     the result folder's log."""

@@ -40,6 +40,9 @@ Choices the paper leaves open (``OnlineOptions``):
   and only for the ``prior_gain_pool * K`` candidates ranked best by their target part;
   prior stops use their exact prior visibility (``PriorPath.vis``).
 - ``max_target_views`` caps the views spent on one target (its hull may keep growing).
+- ``abandon_target``: the mission ends a target's exploration early when the flight's own
+  captures refute it (``perception.track.refute_current``): a spurious area would otherwise
+  take exploration stops up to the cap while every new view contradicts it.
 - ``bridge_spacing_m``: the geometric change cue needs pairs of overlapping captures
   ~20 m apart; legs longer than this get intermediate nadir captures (cost: views, not
   path length). ``None`` = off.
@@ -131,7 +134,7 @@ class TargetDone:
     target_id: int
     views: int
     seen_fraction: float
-    reason: Literal["all_seen", "no_candidates", "view_cap"]
+    reason: Literal["all_seen", "no_candidates", "view_cap", "refuted"]
 
 
 @dataclass
@@ -467,7 +470,7 @@ class OnlinePlanner:
                 self.erased.add(s)
         if len(keep) > 1:
             tour = open_path(np.array([self.stop_pos[s] for s in keep]), self.position,
-                             time_limit_s=self.cfg.tsp_time_limit_s)
+                             time_limit_s=self.cfg.tsp_time_limit_s, search=self.cfg.tsp_search)
             keep = [keep[i] for i in tour.order]
         self.pending = keep
         self._final_phase = True
@@ -557,6 +560,22 @@ class OnlinePlanner:
                               "seen_fraction": round(frac, 4), "reason": reason})
         self.target = None
         self._explored_since_tour = True
+
+    @property
+    def target_views(self) -> int:
+        """Exploration stops spent on the current target so far (0 without one)."""
+        return 0 if self.target is None else int(self.target.views_spent)
+
+    def abandon_target(self, reason: Literal["refuted"] = "refuted") -> list[TargetDone]:
+        """End the current target's exploration before it is complete: the mission's
+        perception refuted it mid-flight (``perception.track.refute_current``). Returns the
+        ``TargetDone`` event (none without a target); the next ``next_view`` goes on as after
+        any finished target."""
+        if self.target is None:
+            return []
+        self._finish_target(reason)
+        events, self._events = self._events, []
+        return events
 
     def observe(self, view: PlannedView, target: TargetArrays | None) -> list[TargetDone]:
         """Record that ``view`` was captured and take the tracker's current ``target``;

@@ -299,7 +299,7 @@ def _distinct_rows(m: sparse.csc_matrix) -> bool:
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
                     rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
                     tsp_time_limit_s: float = 2.0, min_observers: int = 1, improve: bool = False,
-                    stations_seeing: np.ndarray | None = None) -> PriorPath:
+                    stations_seeing: np.ndarray | None = None, tsp_search: str = "descent") -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
     to units), the local improvement when ``improve`` (step 6), then the tour.
@@ -337,7 +337,7 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
     first = np.zeros(len(stop_unit), np.int64)
     first[stop_of_view[::-1]] = chosen[::-1]
     stop_pos = candidates.positions[first]
-    tour = closed_tour(stop_pos, home, tsp_time_limit_s)
+    tour = closed_tour(stop_pos, home, tsp_time_limit_s, tsp_search)
     rank = np.empty(len(stop_unit), np.int64)
     rank[tour.order] = np.arange(len(stop_unit))
     view_stop = rank[stop_of_view]
@@ -497,7 +497,7 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
     path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
                            planning.omega, planning.tsp_time_limit_s, planning.min_observers,
                            bool(getattr(planning, "local_improvement", False)) if improve is None else bool(improve),
-                           stations_seeing=seeing)
+                           stations_seeing=seeing, tsp_search=getattr(planning, "tsp_search", "descent"))
     timings.update(path.timings)
     t = time.perf_counter()
     index = path.candidate_index

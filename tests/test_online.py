@@ -190,3 +190,27 @@ def test_a_prior_stop_is_flown_only_for_samples_the_prior_path_must_cover(world)
     assert flown[True] < flown[False]  # a strict subset: fewer stops, none new
     assert seen_all < 1.0  # what it skipped: unconstrained samples only the erased stops saw
     assert p.prior_seen_fraction_all == 1.0  # the old rule (any unseen sample) saw them all
+
+
+def test_an_abandoned_target_ends_its_exploration_and_the_flight_goes_on(world):
+    """``abandon_target`` (the mission's mid-flight refutation): the target ends with reason
+    'refuted' after the explore stops spent on it, and the remaining prior path is flown."""
+    p = _planner(world, "gimbal", bridge_spacing_m=None)
+    assert p.abandon_target() == [] and p.target_views == 0  # no target: nothing to end
+    target = _box_target()
+    flown, spent = [], 0
+    while len(flown) < 400:
+        v = p.next_view()
+        if v is None:
+            break
+        flown.append(v)
+        p.observe(v, target if spent < 1 else None)
+        if p.target is not None and v.mode == "explore":
+            spent = p.target_views
+            (ev,) = p.abandon_target("refuted")
+            assert ev.reason == "refuted" and ev.views == 1 and ev.seen_fraction < 1.0
+            assert p.target is None
+    modes = [v.mode for v in flown]
+    assert modes.count("explore") == 1
+    assert p.explored[0]["reason"] == "refuted"
+    assert modes[-1] == "final" and p.prior_seen_fraction == 1.0

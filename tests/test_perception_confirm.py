@@ -95,3 +95,31 @@ def test_flight_view_packs_its_masks():
     assert fv.mask_bits.nbytes * 8 >= mask.size and fv.mask_bits.nbytes < mask.size / 7
     assert np.array_equal(fv.mask(), mask) and np.array_equal(fv.judged(), ~mask)
     assert FlightView.of(4, Pose(np.zeros(3), np.eye(3)), mask, None).judged() is None
+
+
+def test_the_area_being_explored_is_refuted_mid_flight_only_by_evidence():
+    """``perception.track.refute_current``: after ``refute_after_views`` explore stops the
+    captures so far vote on the current area; an artefact of one view is refuted, a real
+    change is not, and nothing is checked before the threshold or with the check off."""
+    from types import SimpleNamespace
+
+    from perception.pipeline import ChangePerception
+    from perception.track import Target, refute_current
+
+    t1, scene, views = _flight()
+    perception = SimpleNamespace(flight_views=views, K_s=K, scene=scene)
+    perception.confirm_targets = lambda ts, params, first=None: ChangePerception.confirm_targets(perception, ts, params, first)
+    cfg = SimpleNamespace(refute_after_views=4, flight_confirmation=True, confirm_point_support=0.33, confirm_min_share=0.25)
+
+    def area(corners, tid, kind):
+        roof = _roof(corners)
+        return Target(points=roof, hull_vertices=corners, hull_faces=np.zeros((0, 3), int), kind=kind, id=tid, core=roof)
+
+    real, artefact = area(REMOVED, 1, "removed"), area(STANDING, 2, "removed")
+    tracker = SimpleNamespace(current=artefact, done=[real], queue=[])
+    conf = refute_current(tracker, perception, cfg, explore_views=4)
+    assert conf is not None and not conf.kept and conf.voted >= 10 and conf.share < 0.1
+    assert refute_current(tracker, perception, cfg, explore_views=3) is None  # too early
+    assert refute_current(tracker, perception, SimpleNamespace(**{**vars(cfg), "refute_after_views": 0}), 9) is None
+    tracker = SimpleNamespace(current=real, done=[artefact], queue=[])
+    assert refute_current(tracker, perception, cfg, explore_views=6) is None

@@ -95,6 +95,28 @@ def test_tour_visits_every_stop_once():
         closed_tour(np.zeros((3, 2)), home)
 
 
+def test_descent_tour_is_a_two_opt_local_optimum_and_repeats_exactly():
+    """The default search stops at a local optimum: no 2-opt move shortens the tour, and the
+    same stops give the same order again (the rehearsal's path does not depend on the clock)."""
+    rng = np.random.default_rng(5)
+    pts = np.c_[rng.uniform(0, 600, (120, 2)), np.full(120, 120.0)]
+    home = np.array([0.0, 0.0, 0.0])
+    a = closed_tour(pts, home)
+    b = closed_tour(pts, home)
+    assert np.array_equal(a.order, b.order) and a.length == b.length
+    route = np.vstack([home, pts[a.order], home])
+    d = lambda i, j: np.linalg.norm(route[i] - route[j])  # noqa: E731
+    best = 0.0
+    for i in range(len(route) - 3):
+        for j in range(i + 2, len(route) - 1):
+            best = max(best, d(i, i + 1) + d(j, j + 1) - d(i, j) - d(i + 1, j + 1))
+    assert best < 0.02  # centimetre costs: at most rounding left
+    g = closed_tour(pts, home, time_limit_s=0.3, search="guided")
+    assert sorted(g.order.tolist()) == list(range(120))
+    with pytest.raises(ValueError, match="descent, guided"):
+        closed_tour(pts, home, search="fast")
+
+
 def test_default_home_is_open_ground(box_bundle):
     from planning.prior_path import default_home
 
