@@ -104,6 +104,8 @@ class PerceptionConfig(StrictModel):
                                          "confirmed when at least this share of the views that judge it mask it")
     confirm_min_share: float = Field(0.25, ge=0, le=1, description="flight confirmation: an area is reported when at "
                                      "least this share of its judged evidence points is confirmed")
+    partner_history: int = Field(48, ge=1, description="captures searched (newest first) for the pair partners of "
+                                 "the geometric cue; the latest recent_views of them also feed the extraction")
     refute_after_views: int = Field(4, ge=0, description="mid-flight: once this many exploration stops have been "
                                     "spent on a change area, the captures so far vote on it (the flight "
                                     "confirmation's rule) and an area they refute is explored no further; 0 = off")

@@ -33,6 +33,10 @@ class DetectionParams:
     max_baseline_m: float = 80.0
     pair_partners: int = 2
     """earlier frames of the sequence paired with each new frame"""
+    partner_history: int = 48
+    """captures searched for those partners, newest first (16 until 2026-12-18: an
+    exploration stop 5 m from the last one, or back at an area after a detour, then found
+    its partners only further back; docs/perception.md)"""
     min_inliers: int = 60
     gnss_sigma_m: float = 1.0
     """weak prior on camera centres in the scaled point-to-plane alignment"""

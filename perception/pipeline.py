@@ -112,7 +112,7 @@ class _Frame:
 class ChangePerception:
     """Change detection + 3D change extraction for a sequence of T2 captures."""
 
-    def __init__(self, t1, camera, config=None, t1_lighting: str = "baked", history: int = 16):
+    def __init__(self, t1, camera, config=None, t1_lighting: str = "baked", history: int | None = None):
         from perception.render import Renderer, scaled_camera
         from planning.view import intrinsics_matrix
 
@@ -128,7 +128,9 @@ class ChangePerception:
         self.cam_s = scaled_camera(camera, self.scale)
         self.K = intrinsics_matrix(camera)
         self.K_s = intrinsics_matrix(self.cam_s)
-        self.history = int(history)
+        # captures kept for pairing (newest first; ``partner_history``), the latest
+        # ``recent_views`` of them also for the extraction
+        self.history = int(history if history is not None else self.params.partner_history)
         self.frames: list[_Frame] = []
         # new structure found so far (extract.Occluder): it hides T1 from later views too
         self.occluders: list[Occluder] = []

@@ -179,3 +179,26 @@ def test_the_stereo_cue_is_off_by_default_and_quiet_where_nothing_changed():
     assert all(not r.clusters for _, r in quiet)
     stereo = [r.stats["stereo_fraction"] for _, r in quiet if "stereo_fraction" in r.stats]
     assert len(stereo) >= 3 and max(stereo) < 0.02
+
+
+def test_pair_partners_come_from_further_back_when_the_latest_captures_cannot_pair():
+    """``partner_history``: captures are kept for pairing up to that many; the newest valid
+    partner is taken, and one far back is used when the latest are too close (an
+    exploration stop a few metres from the last one) -- with 16 kept it was gone."""
+    from types import SimpleNamespace
+
+    from perception.geometry import Pose
+
+    t1 = box_mesh([KEPT], size=120, jitter=0.2)
+    cp, _, _ = fly(t1, t1, _views(1), params={**PARAMS, "partner_history": 3})
+    assert cp.history == 3 and len(cp.frames) == 3  # five processed, three kept
+    cp = ChangePerception(t1, CAM, PARAMS)
+    assert cp.history == 48
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    old = SimpleNamespace(view_id=0, pose=Pose(np.array([15.0, 0.0, 70.0]), R))
+    near = [SimpleNamespace(view_id=i, pose=Pose(np.array([2.0, 0.0, 70.0]), R)) for i in range(1, 31)]
+    cp.frames = [old] + near
+    got = cp._partners(Pose(np.array([0.0, 0.0, 70.0]), R))
+    assert [f.view_id for f in got] == [0]  # 2 m baselines are below min_baseline_m
+    cp.frames = [SimpleNamespace(view_id=40, pose=Pose(np.array([-12.0, 0.0, 70.0]), R))] + near + [old]
+    assert [f.view_id for f in cp._partners(Pose(np.array([0.0, 0.0, 70.0]), R))] == [0, 40]  # newest first
