@@ -16,12 +16,12 @@ runs with ``simulation.vehicle_pose: mavlink``: its vehicle holds where the flig
 chain puts it (``mission.sitl.emulator.reported_hold_enu``), so every frame is
 bit-identical and so is everything downstream.
 
-The other difference between two runs of the same inputs is OR-Tools' guided local search
-(``planning.tour``, the prior path's tour and the online planner's final tour): it runs for
-a wall-clock budget, so it makes more or fewer moves as the machine is loaded (measured: 90
-stops, 0.235 s, tours of 2150.3 m and 2098.6 m from the same input). The product keeps the
-timed search (its tours are ~4 % shorter than greedy descent's); the test gives both runs
-the same solver with a deterministic stop (``_solve_to_local_optimum``: greedy descent to a local optimum, ~0.15 s for 90 stops).
+The other difference between two runs of the same inputs used to be OR-Tools' guided local
+search (``planning.tour``): it ran for a wall-clock budget, so it made more or fewer moves as
+the machine was loaded (measured: 90 stops, 0.235 s, tours of 2150.3 m and 2098.6 m from the
+same input), and this test gave both runs a deterministic solver. Since 2026-12-18 the
+product's default search (``planning.tsp_search: descent``) is that solver: greedy descent to
+a local optimum, the same tour under any load, so both runs use the product's own tours.
 
 A reduced camera (320 x 240, same five-camera rig, full-scale feature detection) keeps
 the pair at ~5 minutes on 2 loaded cores (flight 174 s, rehearsal 133 s, load ~4.5); the
@@ -77,27 +77,6 @@ def demo(tmp_path_factory):
     return scene, cfg
 
 
-def _solve_to_local_optimum(cost: np.ndarray, start: int, end: int, time_limit_s: float) -> list[int]:
-    """``planning.tour._solve`` with a deterministic stop: the same model and first solution,
-    then greedy descent until no move improves (no wall-clock budget; ``time_limit_s`` is only
-    the safety cap)."""
-    from ortools.constraint_solver import pywrapcp, routing_enums_pb2
-
-    manager = pywrapcp.RoutingIndexManager(len(cost), 1, [start], [end])
-    routing = pywrapcp.RoutingModel(manager)
-    routing.SetArcCostEvaluatorOfAllVehicles(routing.RegisterTransitMatrix(cost.tolist()))
-    params = pywrapcp.DefaultRoutingSearchParameters()
-    params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-    params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT
-    params.time_limit.FromSeconds(60)
-    solution = routing.SolveWithParameters(params)
-    order, index = [], routing.Start(0)
-    while not routing.IsEnd(index):
-        order.append(manager.IndexToNode(index))
-        index = solution.Value(routing.NextVar(index))
-    return order + [manager.IndexToNode(index)]
-
-
 def _stops(out: Path) -> list[tuple[int, str]]:
     return [(r["planned"]["stop"], r["planned"]["mode"]) for r in records(out, "view")]
 
@@ -108,17 +87,14 @@ def _hulls(out: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(v, f) for _, v, f in load_result_hulls(out)[1]]
 
 
-async def test_fly_the_demo_scene_finds_what_the_rehearsal_finds(demo, tmp_path, monkeypatch):
+async def test_fly_the_demo_scene_finds_what_the_rehearsal_finds(demo, tmp_path):
     import mission.rehearsal as rehearsal
     from mission.controller import fly_async
     from mission.evaluate import evaluate_result, iou_matrix, match_changes
     from mission.journal import validate_summary
 
-    import planning.tour
-
     scene, cfg_path = demo
     out, out_r = tmp_path / "flight", tmp_path / "rehearsal"
-    monkeypatch.setattr(planning.tour, "_solve", _solve_to_local_optimum)   # both runs (one process)
     t0 = time.monotonic()
     async with harness(scene, cfg_path, speedup=30.0, camera_mavlink=True) as h:
         s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
