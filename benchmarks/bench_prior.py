@@ -14,7 +14,7 @@ built in memory as a ``planning.scene.Mesh``).
 
     .venv/bin/python benchmarks/bench_prior.py [--sizes 0.1 0.4 0.8 2] [--rig five|gimbal]
         [--spacing 3.0] [--min-observers 1] [--no-lp] [--method fast|exact|culled] [--baseline exact|none]
-        [--scene 0.8=out/scenes/city-900] [--repeat 3] [--improve] [--ilp]
+        [--scene 0.8=out/scenes/city-900] [--repeat 3] [--improve] [--ilp] [--removal-spacing 6]
 
 Each city is planned with ``--method`` (default 'culled', the planner's default; 'fast' adds
 probe-station occlusion) and, in the same run, with ``--baseline`` (default 'exact', the
@@ -23,6 +23,12 @@ ratio and the agreement of the two visibility matrices (identical entries, sampl
 under one but not the other), the process CPU time of each plan (all threads: on the shared
 machine wall times vary with the load) and that every constrained sample (seen by at least
 ``planning.min_observers`` candidate stations) is covered.
+
+With ``--removal-spacing S`` the ``--method`` run removes views on samples S metres apart and
+checks the result against all samples (``planning.coverage``) while the baseline run removes on
+all samples; the method's chosen units are then compared with the LP bound of the baseline's
+full-resolution matrix, and the share of the baseline's constrained samples they observe is
+printed (the rule of the coarse run is its own: ``planning.coverage``, step 3).
 """
 
 from __future__ import annotations
@@ -248,6 +254,29 @@ def report(area, source, mesh, path, wall, label, args) -> float:
     return wall
 
 
+def coarse_report(path, base, args) -> None:
+    """The coarse-to-fine run (``path``) against the full-resolution removal (``base``, same
+    samples): chosen units, coverage of the base's constrained samples, LP bound of its matrix."""
+    from scipy import sparse
+
+    st = path.stats
+    units = sparse.csc_matrix(base.units)
+    seen = np.diff(sparse.csr_matrix(path.vis).indptr) > 0
+    con = base.constrained
+    print(f"  [coarse {args.removal_spacing:g} m] removal on {st['removal_samples']} of {st['samples']} samples, "
+          f"{st['checked_after_removal']} checked against every candidate, {st['units_added_by_check']} units added, "
+          f"{st['units_dropped_by_check']} dropped; chosen units {st['units_kept']} vs {base.stats['units_kept']} "
+          f"({st['units_kept'] / max(base.stats['units_kept'], 1):.3f}), tour {path.length:.0f} m vs {base.length:.0f} m")
+    print(f"  [coarse {args.removal_spacing:g} m] the full-resolution rule's {int(con.sum())} constrained samples observed: "
+          f"{seen[con].mean():.5f}; its own {int(path.constrained.sum())}: {seen[path.constrained].mean():.5f}")
+    if not args.no_lp:
+        t1 = time.perf_counter()
+        bound, status = lp_bound(units, args.lp_time, con)
+        print(f"  [coarse {args.removal_spacing:g} m] LP lower bound of the full-resolution matrix {bound:.1f} units "
+              f"({status}, {time.perf_counter() - t1:.1f}s): chosen / bound = {_ratio(st['units_kept'], bound)} "
+              f"(full-resolution removal {_ratio(base.stats['units_kept'], bound)})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=float, nargs="+", default=[0.1, 0.4, 0.8, 2.0], help="city areas in km^2")
@@ -264,6 +293,9 @@ def main() -> None:
     ap.add_argument("--baseline", choices=["exact", "culled", "none"], default="exact")
     ap.add_argument("--scene", nargs="*", default=[], metavar="KM2=DIR",
                     help="use a scene bundle for a size, e.g. 0.8=out/scenes/city-900")
+    ap.add_argument("--removal-spacing", type=float, default=None,
+                    help="planning.removal_spacing_m of the --method run (coarse-to-fine removal, planning.coverage); "
+                         "the --baseline run keeps the full-resolution removal: use --baseline culled to compare the two")
     ap.add_argument("--improve", action="store_true",
                     help="run the local improvement after the greedy removal (step 6 of planning.prior_path)")
     ap.add_argument("--no-realtime", action="store_true", help="skip the real-time step timing")
@@ -277,11 +309,14 @@ def main() -> None:
 
     scenes = {float(k): v for k, v in (item.split("=", 1) for item in args.scene)}
     cfg = load_config()
+    p_method = cfg.planning
     cfg.rig.kind = args.rig
     if args.spacing is not None:
         cfg.planning.sample_spacing_m = args.spacing
     if args.min_observers is not None:
         cfg.planning.min_observers = args.min_observers
+    if args.removal_spacing is not None:
+        p_method = cfg.planning.model_copy(update={"removal_spacing_m": args.removal_spacing})
     print(f"rig {args.rig}, spacing {cfg.planning.sample_spacing_m} m, min_observers {cfg.planning.min_observers}, safe height {cfg.planning.safe_height_m} m, "
           f"prior radius {cfg.planning.prior_radius_m} m, camera {cfg.camera.width}x{cfg.camera.height} "
           f"hfov {cfg.camera.hfov_deg} deg, method {args.method} vs baseline {args.baseline}")
@@ -291,30 +326,37 @@ def main() -> None:
             plan_prior_path(box_city(150.0, 1), cfg.planning, cfg.camera, cfg.rig, visibility_method=args.method)
         print(f"\n== {area:g} km^2 ({source}, {mesh.n_faces} faces)")
         # method and baseline alternate --repeat times on the shared machine; the minimum counts
-        walls: dict[str, list[float]] = {args.method: [], args.baseline: []}
-        vis_t: dict[str, list[float]] = {args.method: [], args.baseline: []}
-        cpus: dict[str, list[float]] = {args.method: [], args.baseline: []}
+        # keyed by role ('m' the method run, 'b' the baseline run): the two may share a method
+        walls: dict[str, list[float]] = {"m": [], "b": []}
+        vis_t: dict[str, list[float]] = {"m": [], "b": []}
+        cpus: dict[str, list[float]] = {"m": [], "b": []}
         for rep in range(args.repeat):
-            for meth in [args.method] + ([args.baseline] if args.baseline != "none" and rep < args.repeat - 1 else []):
+            runs = [("m", args.method, p_method)]
+            if args.baseline != "none" and rep < args.repeat - 1:
+                runs.append(("b", args.baseline, cfg.planning))
+            for role, meth, planning in runs:
                 t0, c0 = time.perf_counter(), time.process_time()
-                p_ = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=meth,
-                                     improve=args.improve)
-                walls[meth].append(time.perf_counter() - t0)
-                cpus[meth].append(time.process_time() - c0)
-                vis_t[meth].append(p_.timings["visibility"])
+                p_ = plan_prior_path(mesh, planning, cfg.camera, cfg.rig, visibility_method=meth, improve=args.improve)
+                walls[role].append(time.perf_counter() - t0)
+                cpus[role].append(time.process_time() - c0)
+                vis_t[role].append(p_.timings["visibility"])
         path = p_
+        if args.removal_spacing is not None:  # the LP bound needs the full-resolution matrix: after the baseline
+            args.no_lp, no_lp = True, args.no_lp
         if args.repeat > 1:
-            print(f"  [{args.method}] totals " + " ".join(f"{w:.2f}" for w in walls[args.method]) + " s, visibility "
-                  + " ".join(f"{w:.2f}" for w in vis_t[args.method]) + " s")
-        path.timings["visibility"] = min(vis_t[args.method])
-        wall = report(area, source, mesh, path, min(walls[args.method]), args.method, args)
+            print(f"  [{args.method}] totals " + " ".join(f"{w:.2f}" for w in walls["m"]) + " s, visibility "
+                  + " ".join(f"{w:.2f}" for w in vis_t["m"]) + " s")
+        path.timings["visibility"] = min(vis_t["m"])
+        wall = report(area, source, mesh, path, min(walls["m"]), args.method, args)
+        if args.removal_spacing is not None:
+            args.no_lp = no_lp
         if args.method == "fast" and PROBE_STATS:
             ps = PROBE_STATS
             rays = ps["probe_rays"] + ps["undecided_rays"] + ps["recheck_rays"]
             print(f"  [fast] rays {rays} of {ps['pairs']} pairs ({rays / max(ps['pairs'], 1):.3f}): probes "
                   f"{ps['probe_rays']}, undecided {ps['undecided_rays']}, re-checked {ps['recheck_rays']}")
             print("  [fast] visibility split: " + ", ".join(f"{k[2:]} {v:.2f}s" for k, v in ps.items() if k.startswith("t_")))
-        print(f"  [{args.method}] process CPU {min(cpus[args.method]):.2f}s (all threads), load average "
+        print(f"  [{args.method}] process CPU {min(cpus['m']):.2f}s (all threads), load average "
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         st = path.stats
         print(f"  [{args.method}] every constrained sample (seen by >= {st['min_observers']} candidate stations) covered: "
@@ -323,23 +365,26 @@ def main() -> None:
             t0, c0 = time.perf_counter(), time.process_time()
             base = plan_prior_path(mesh, cfg.planning, cfg.camera, cfg.rig, visibility_method=args.baseline,
                                    improve=args.improve)
-            walls[args.baseline].append(time.perf_counter() - t0)
-            cpus[args.baseline].append(time.process_time() - c0)
-            vis_t[args.baseline].append(base.timings["visibility"])
+            walls["b"].append(time.perf_counter() - t0)
+            cpus["b"].append(time.process_time() - c0)
+            vis_t["b"].append(base.timings["visibility"])
             if args.repeat > 1:
-                print(f"  [{args.baseline}] totals " + " ".join(f"{w:.2f}" for w in walls[args.baseline]) + " s, visibility "
-                      + " ".join(f"{w:.2f}" for w in vis_t[args.baseline]) + " s")
-            base.timings["visibility"] = min(vis_t[args.baseline])
-            bwall = report(area, source, mesh, base, min(walls[args.baseline]), args.baseline, args)
-            print(f"  [{args.baseline}] process CPU {min(cpus[args.baseline]):.2f}s (all threads)")
-            ag = agreement(base.units, path.units)
+                print(f"  [{args.baseline}] totals " + " ".join(f"{w:.2f}" for w in walls["b"]) + " s, visibility "
+                      + " ".join(f"{w:.2f}" for w in vis_t["b"]) + " s")
+            base.timings["visibility"] = min(vis_t["b"])
+            bwall = report(area, source, mesh, base, min(walls["b"]), args.baseline, args)
+            print(f"  [{args.baseline}] process CPU {min(cpus['b']):.2f}s (all threads)")
             vb, vf = base.timings["visibility"], path.timings["visibility"]
             print(f"  {args.method} vs {args.baseline}: total {wall:.2f}s / {bwall:.2f}s = {wall / bwall:.3f}, "
                   f"visibility {vf:.2f}s / {vb:.2f}s = {vf / vb:.3f} (x{vb / vf:.2f} faster)")
-            print(f"  agreement: {ag['identical']:.4f} of entries identical ({ag['differing']} differ: "
-                  f"{ag['only_base']} only {args.baseline}, {ag['only_fast']} only {args.method}); observable samples "
-                  f"only under {args.baseline} {ag['obs_base_only']}, only under {args.method} {ag['obs_fast_only']}; "
-                  f"chosen units {path.stats['units_kept']} vs {base.stats['units_kept']}")
+            if args.removal_spacing is not None:
+                coarse_report(path, base, args)
+            else:
+                ag = agreement(base.units, path.units)
+                print(f"  agreement: {ag['identical']:.4f} of entries identical ({ag['differing']} differ: "
+                      f"{ag['only_base']} only {args.baseline}, {ag['only_fast']} only {args.method}); observable "
+                      f"samples only under {args.baseline} {ag['obs_base_only']}, only under {args.method} "
+                      f"{ag['obs_fast_only']}; chosen units {path.stats['units_kept']} vs {base.stats['units_kept']}")
         if area == args.sizes[0] and not args.no_realtime:
             realtime_step(mesh, cfg, path)
         sys.stdout.flush()

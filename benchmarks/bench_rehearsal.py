@@ -79,13 +79,7 @@ def oracle_run(bundle, cfg, options=None, label="oracle") -> dict:
     P, cam, rig = cfg.planning, cfg.camera, cfg.rig
     home = default_home(bundle.t1)
     path, prior_time = cached_prior_path(bundle, cfg, home)
-    import dataclasses
-
-    from planning.online import OnlineOptions
-
-    options = options or OnlineOptions()
-    if options.pad_limit_m is None:
-        options = dataclasses.replace(options, pad_limit_m=cfg.vehicle.geofence_margin_m)
+    options = cfg.planner_options(options)
     planner = OnlinePlanner(path, bundle.t1.raycasting_scene(), P, cam, rig, options, start=home)
     params = VisibilityParams.from_config(P)
     gts = [c for c in bundle.changes]

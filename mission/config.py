@@ -157,6 +157,30 @@ class RevisitConfig(StrictModel):
         all three plan the same prior path."""
         return max(self.vehicle.geofence_margin_m, 0.0)
 
+    def planner_options(self, options: Any | None = None) -> Any:
+        """``planning.online.OnlineOptions`` as every flight builds them (``rehearse``,
+        ``fly``, the benchmark): the real-time views' padding limited to the geofence margin
+        (``view_pad_limit``), and the explore stop chosen among the top K so that its
+        capture has a stereo partner by the perception's own rule (baseline limits, camera
+        turn, partner history in stops; ``perception.config.DetectionParams``). Fields
+        already set in ``options`` are kept."""
+        import dataclasses
+        import math
+
+        from perception.config import DetectionParams
+        from planning.online import OnlineOptions
+
+        opts = options or OnlineOptions()
+        if opts.pad_limit_m is None:
+            opts = dataclasses.replace(opts, pad_limit_m=self.view_pad_limit)
+        if opts.pair_baseline_m is None:
+            p = DetectionParams.from_config(self.perception)
+            per_stop = 5 if self.rig.kind == "five" else 1
+            opts = dataclasses.replace(opts, pair_baseline_m=(p.min_baseline_m, p.max_baseline_m),
+                                       pair_history=max(1, math.ceil(p.partner_history / per_stop)),
+                                       pair_max_turn_deg=p.partner_max_turn_deg)
+        return opts
+
 
 def _expected(err: dict[str, Any]) -> str:
     kind = err.get("type", "")

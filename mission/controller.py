@@ -449,14 +449,7 @@ class MissionController:
         """``planning.online.OnlineOptions`` as ``revisit rehearse`` builds them: the real-time
         views' padding is limited to the geofence margin (``RevisitConfig.view_pad_limit``),
         so the flight plans the views the rehearsal plans, all inside the fence."""
-        import dataclasses
-
-        from planning.online import OnlineOptions
-
-        opts = self.opt.planner_options or OnlineOptions()
-        if opts.pad_limit_m is None:
-            opts = dataclasses.replace(opts, pad_limit_m=self.cfg.view_pad_limit)
-        return opts
+        return self.cfg.planner_options(self.opt.planner_options)
 
     def _restore(self) -> dict | None:
         """Planner, tracker and counters from the last ``planner_state`` record of the log."""

@@ -161,16 +161,10 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     plan_stops: list[StopPlan] = []
     with console.status(f"planning ({method}) on {bundle.name} ..."):
         if method == "revisit":
-            import dataclasses
-
-            from planning.online import OnlineOptions
-
             # views stay inside the geofence: the padding margin is clipped to its margin
             pad = cfg.view_pad_limit
             prior_path = plan_prior_path(bundle.t1, P, cam, rig, home=home, pad_limit=pad)
-            opts = options or OnlineOptions()
-            if opts.pad_limit_m is None:
-                opts = dataclasses.replace(opts, pad_limit_m=pad)
+            opts = cfg.planner_options(options)
             planner = OnlinePlanner(prior_path, bundle.t1.raycasting_scene(), P, cam, rig, opts, start=home)
             prior_views = int(len(prior_path.views))
         else:

@@ -32,6 +32,8 @@ class DetectionParams:
     min_baseline_m: float = 6.0
     max_baseline_m: float = 80.0
     pair_partners: int = 2
+    partner_max_turn_deg: float = 50.0
+    """a partner's camera axis is within this angle of the capture's"""
     """earlier frames of the sequence paired with each new frame"""
     partner_history: int = 48
     """captures searched for those partners, newest first (16 until 2026-12-18: an

@@ -194,7 +194,7 @@ class ChangePerception:
                 continue
             if np.linalg.norm(self._footprint(fr.pose) - fp) > 0.6 * width:
                 continue
-            if float(fr.pose.rotation[:, 2] @ pose.rotation[:, 2]) < np.cos(np.radians(50)):
+            if float(fr.pose.rotation[:, 2] @ pose.rotation[:, 2]) < np.cos(np.radians(p.partner_max_turn_deg)):
                 continue
             out.append(fr)
             if len(out) >= p.pair_partners:

@@ -102,6 +102,7 @@ class PlanningConfig(StrictModel):
     tsp_search: Literal["descent", "guided"] = Field("descent", description="TSP search (planning.tour): descent = local optimum, the same tour under any load; guided = guided local search for tsp_time_limit_s, clock-dependent")
     tsp_time_limit_s: float = Field(2.0, gt=0, description="OR-Tools guided local search time limit (tsp_search: guided)")
     min_observers: int = Field(20, ge=1, description="prior path: samples seen by fewer candidate stations are not a hard coverage constraint (1 = strict; docs/planning.md)")
+    removal_spacing_m: float | None = Field(None, gt=0, description="prior path: the greedy removal runs on samples about this far apart (no effect unless above sample_spacing_m), then the chosen stations are checked against all samples and stations added until every constrained sample is observed (planning.coverage; null = the removal on all samples)")
     local_improvement: bool = Field(False, description="prior path: 2-for-1 swaps after the greedy removal (step 6 of planning.prior_path; fewer stations, less overlap for perception)")
     seed: int = Field(0, description="seed of the Poisson-disk sampler")
     priors: PriorsConfig = Field(default_factory=PriorsConfig)

@@ -18,7 +18,8 @@ Algorithm 1 (planning half), per call of ``next_view``:
      orientations each; candidates = (V_prior \\ V_visited) u V_rt filtered by Eq. 10 to
      those that see at least one s in S_rt; gain g(v | V_visited) (Eqs. 8, 9:
      sum over the samples v sees of omega q_i - gamma n_i, S = S_rt u S_prior); the top K
-     (``top_k`` = 10) by gain, then the one nearest the current position.
+     (``top_k`` = 10) by gain, then the one nearest the current position (one with a
+     stereo partner when one is, ``pair_baseline_m`` below).
      The target is *done* when every sample of S_rt that some candidate can see has been
      seen by a visited view (no candidates left also ends it): ``observe`` returns a
      ``TargetDone`` event, the mission tells the tracker to finish it and hands the next
@@ -43,9 +44,18 @@ Choices the paper leaves open (``OnlineOptions``):
 - ``abandon_target``: the mission ends a target's exploration early when the flight's own
   captures refute it (``perception.track.refute_current``): a spurious area would otherwise
   take exploration stops up to the cap while every new view contradicts it.
+- ``pair_baseline_m`` (min, max): the geometric change cue pairs each capture with a
+  partner, an earlier stop at a distance in [min, max] holding a view turned at most
+  ``pair_max_turn_deg`` from one of its own (``perception.pipeline``; the mission layer
+  passes its limits). A candidate *has a partner* when one of the last ``pair_history``
+  visited stops is such a stop. Among the top K the planner takes the nearest candidate
+  that has one (the nearest of all when none has), and when the chosen explore stop still
+  has none -- a target far from every recent stop, the first stop over it -- the leg to it
+  is bridged like a prior leg (``bridge_spacing_m``); the bridges are dropped if the target
+  ends on the way. ``None`` = the paper's rule (the nearest, explore legs never bridged).
 - ``bridge_spacing_m``: the geometric change cue needs pairs of overlapping captures
-  ~20 m apart; legs longer than this get intermediate nadir captures (cost: views, not
-  path length). ``None`` = off.
+  ~20 m apart; prior legs longer than this get intermediate nadir captures (cost: views,
+  not path length), and explore legs to a stop without a partner (above). ``None`` = off.
 
 Incremental visibility: prior stops x prior samples comes from the prior path; only new
 target samples (per hull version) x nearby stops and new real-time stops are ray-cast. The
@@ -153,6 +163,9 @@ class OnlineOptions:
     prior_gain_stride: int = 6  #: decimation of S_prior for real-time views' prior term
     prior_gain_pool: int = 2  #: prior term evaluated for this many x K candidates
     bridge_spacing_m: float | None = 40.0
+    pair_baseline_m: tuple[float, float] | None = None  #: explore stops with a stereo partner at this distance when the top K allows (mission: perception's)
+    pair_history: int = 10  #: visited stops searched for that partner (mission: perception.partner_history in stops)
+    pair_max_turn_deg: float = 50.0  #: the partner's camera axis within this of the stop's (mission: perception's)
     min_unseen_samples: int = 1  #: Algorithm 1: a prior stop is flown if it sees >= this many unseen samples
     unseen_constrained_only: bool = True  #: Algorithm 1's 'unseen samples': the prior path's constrained ones (its coverage constraint)
     pad_limit_m: float | None = None
@@ -229,6 +242,7 @@ class OnlinePlanner:
         self.explored: list[dict] = []
         self._leg: list[int] = []  # bridge stops queued before the planned stop
         self._leg_goal: int | None = None
+        self._leg_target: int | None = None  # the target an explore leg's bridges lead to
         self._explored_since_tour = False
         self._events: list[TargetDone] = []
         self.step_times: list[float] = []
@@ -502,12 +516,22 @@ class OnlinePlanner:
             self.step_times.append(time.perf_counter() - t0)
 
     def _next_view(self) -> PlannedView | None:
+        if self._leg_target is not None and (self.target is None or self.target.id != self._leg_target):
+            # the target this explore leg flew to ended (complete, refuted) or gave way: its
+            # bridges are moot, and a prior stop it led to goes back to the pending ones
+            goal = self._leg_goal
+            self._leg, self._leg_goal, self._leg_target = [], None, None
+            if goal is not None and goal < self.n_prior_stops and goal not in self.visited_set:
+                self.pending.insert(0, goal)
         if self._leg:
             s = self._leg.pop(0)
             self.mode_counts["bridge"] += 1
             return self._planned(s, "bridge")
         if self._leg_goal is not None:
             s, self._leg_goal = self._leg_goal, None
+            if self._leg_target is not None:
+                self._leg_target = None
+                return self._planned(s, "explore")
             mode = "explore" if self.stop_src[s] == SRC_REALTIME else ("final" if self._final_phase else "prior")
             return self._planned(s, mode)
         if self.target is not None:
@@ -515,12 +539,19 @@ class OnlinePlanner:
                 cand, gains = self._top_k_candidates()
                 if len(cand):
                     d = np.linalg.norm(np.array([self.stop_pos[s] for s in cand]) - self.position, axis=1)
-                    j = int(np.argmin(d))
+                    j = self._nearest(cand, d)
                     s = int(cand[j])
                     if s < self.n_prior_stops and s in self.pending:
                         self.pending.remove(s)
                     self.mode_counts["explore"] += 1
-                    return self._planned(s, "explore", float(gains[j]))  # explore legs are short: no bridges
+                    if self.opt.pair_baseline_m is not None and self.visited and not self._has_partner(s):
+                        # a far target (no recent stop within the pair baseline): bridge the leg
+                        # so the first capture over it has a partner
+                        planned = self._bridged(s, "explore", float(gains[j]))
+                        if self._leg_goal is not None:
+                            self._leg_target = int(self.target.id)
+                        return planned
+                    return self._planned(s, "explore", float(gains[j]))
             self._finish_target("all_seen" if self._target_complete() else
                                 ("view_cap" if self.target.views_spent >= self.opt.max_target_views else "no_candidates"))
         if self.opt.final_tsp and self._explored_since_tour and self.target is None:
@@ -532,6 +563,30 @@ class OnlinePlanner:
         mode = "final" if self._final_phase else "prior"
         self.mode_counts[mode] += 1
         return self._bridged(s, mode)
+
+    def _has_partner(self, s: int) -> bool:
+        """Would a capture at stop ``s`` have a stereo partner among the last ``pair_history``
+        visited stops (``OnlineOptions.pair_baseline_m``, ``pair_max_turn_deg``)?"""
+        lo, hi = self.opt.pair_baseline_m
+        recent = self.visited[-max(1, int(self.opt.pair_history)):]
+        if not recent:
+            return False
+        d = np.linalg.norm(np.array([self.stop_pos[v] for v in recent]) - self.stop_pos[s], axis=1)
+        axes = self.stop_rot[s][:, :, 2]  # (k, 3) camera axes of the stop's views
+        cos = math.cos(math.radians(self.opt.pair_max_turn_deg))
+        for v in np.asarray(recent)[(d >= lo) & (d <= hi)]:
+            if np.any(self.stop_rot[int(v)][:, :, 2] @ axes.T >= cos):
+                return True
+        return False
+
+    def _nearest(self, cand: np.ndarray, d: np.ndarray) -> int:
+        """Algorithm 2's last step: the top-K candidate nearest the current stop; with
+        ``pair_baseline_m``, the nearest that would have a stereo partner when any would."""
+        if self.opt.pair_baseline_m is not None:
+            ok = np.array([self._has_partner(int(s)) for s in cand])
+            if ok.any():
+                return int(np.argmin(np.where(ok, d, np.inf)))
+        return int(np.argmin(d))
 
     def _bridged(self, s: int, mode: str, gain: float | None = None) -> PlannedView:
         """Insert nadir bridge captures on a long leg (``bridge_spacing_m``)."""
@@ -673,6 +728,7 @@ class OnlinePlanner:
                                              "views_spent": int(t.views_spent)},
             "leg": [int(s) for s in self._leg],
             "leg_goal": self._leg_goal,
+            "leg_target": self._leg_target,
             "explored_since_tour": self._explored_since_tour,
             "final_phase": self._final_phase,
             "mode_counts": dict(self.mode_counts),
@@ -706,6 +762,7 @@ class OnlinePlanner:
         p.explored = list(state["explored"])
         p._leg = [int(s) for s in state["leg"]]
         p._leg_goal = state["leg_goal"]
+        p._leg_target = state.get("leg_target")
         p._explored_since_tour = bool(state["explored_since_tour"])
         p._final_phase = bool(state["final_phase"])
         p.mode_counts = dict(state["mode_counts"])

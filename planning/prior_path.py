@@ -53,6 +53,11 @@ of its views' g, and a station is removed only if no sample loses its last obser
 i.e. a station is kept iff any of its views is needed. All five views of a kept station are
 flown.
 
+Coarse-to-fine (``planning.removal_spacing_m``, off by default, e.g. 6 m): the removal runs on a thinned
+subset of the samples and ``plan_prior_path`` then checks the kept units against all samples,
+adds units until every constrained sample is observed and runs the removal once more
+(``planning.coverage``); the path's samples, ``vis`` and ``constrained`` are the full ones.
+
 Pure and synchronous; stage timings are measured with ``time.perf_counter`` for reports.
 """
 
@@ -69,12 +74,13 @@ from scipy import sparse
 from planning.candidate_views import candidate_positions, views_at
 from planning.changeability import prior_changeability
 from planning.config import CameraConfig, PlanningConfig, RigConfig
+from planning.coverage import FineCoverage, check_coverage, thin_samples
 from planning.priors import face_priors
 from planning.sample import Samples, sample_mesh, sample_triangles
 from planning.scene import Mesh
 from planning.tour import closed_tour
 from planning.view import ViewSet
-from planning.visibility import (METHODS, VisibilityParams, compiled_kernels_available, expand_slots,
+from planning.visibility import (METHODS, VisibilityParams, compiled_kernels_available, expand_slots, occluded,
                                  position_visibility, slot_counts, view_matrix)
 
 
@@ -299,13 +305,15 @@ def _distinct_rows(m: sparse.csc_matrix) -> bool:
 def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatrix, unit_of_view: np.ndarray,
                     rig: Literal["five", "gimbal"], home: np.ndarray, omega: float = 3.0,
                     tsp_time_limit_s: float = 2.0, min_observers: int = 1, improve: bool = False,
-                    stations_seeing: np.ndarray | None = None, tsp_search: str = "descent") -> PriorPath:
+                    stations_seeing: np.ndarray | None = None, tsp_search: str = "descent",
+                    refine: Callable[[np.ndarray], np.ndarray] | None = None) -> PriorPath:
     """Greedy removal over the ``units (N, U)`` observation-count matrix (a column per view for
     the gimbal, per station for the five-camera rig; ``unit_of_view (V,)`` maps candidate views
     to units), the local improvement when ``improve`` (step 6), then the tour.
     ``stations_seeing (N,)``: how many candidate stations observe each sample, when the caller
-    already knows it (else ``observing_stations``). ``vis``
-    of the result is left empty (``plan_prior_path`` fills it)."""
+    already knows it (else ``observing_stations``). ``refine(keep) -> keep``: called on the
+    kept units before the tour (``plan_prior_path``'s fine coverage check may add units).
+    ``vis`` of the result is left empty (``plan_prior_path`` fills it)."""
     if rig not in ("five", "gimbal"):
         raise ValueError(f"rig must be 'five' or 'gimbal', got {rig!r}")
     unit_of_view = np.asarray(unit_of_view, dtype=np.int64).reshape(-1)
@@ -328,8 +336,15 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
         g0 = np.asarray(a.T @ prior_changeability(samples.prior, cover0, omega)).ravel()  # Eq. 7
         keep, n_swaps, n_drops = improve_removal(a, res.keep, g0, constrained)
         res = RemovalResult(keep, np.asarray(a[:, keep].sum(axis=1)).ravel().astype(np.float64), res.pops, res.reverts)
-    chosen = np.flatnonzero(res.keep[unit_of_view])
     timings["improvement"] = time.perf_counter() - t0
+    if refine is not None:
+        t0 = time.perf_counter()
+        keep = np.asarray(refine(res.keep.copy()), bool)
+        if not np.array_equal(keep, res.keep):
+            a = sparse.csc_matrix(units)
+            res = RemovalResult(keep, np.asarray(a[:, keep].sum(axis=1)).ravel().astype(np.float64), res.pops, res.reverts)
+        timings["coverage_check"] = time.perf_counter() - t0
+    chosen = np.flatnonzero(res.keep[unit_of_view])
 
     t0 = time.perf_counter()
     stop_unit, stop_of_view = np.unique(unit_of_view[chosen], return_inverse=True)
@@ -383,6 +398,34 @@ def select_and_tour(samples: Samples, candidates: ViewSet, units: sparse.spmatri
         candidate_index=chosen,
         constrained=constrained,
     )
+
+
+def _fine_stats(path: PriorPath, samples: Samples, fine: FineCoverage, n_removal: int) -> None:
+    """Coverage figures of a coarse-to-fine plan over all samples (``planning.coverage``).
+    'observable' here counts the samples the chosen views observe plus the constrained ones
+    (the check did not cast rays for the others)."""
+    cov = np.diff(path.vis.indptr)
+    covered = cov > 0
+    con = fine.constrained
+    observable = covered | con
+    q = samples.prior
+    path.samples = samples
+    path.constrained = con
+    path.stats.update({
+        "samples": int(len(samples)),
+        "removal_samples": int(n_removal),
+        "observable": int(observable.sum()),
+        "covered": int(covered.sum()),
+        "coverage_of_observable": float(covered[observable].mean()) if observable.any() else 1.0,
+        "constrained": int(con.sum()),
+        "coverage_of_constrained": float(covered[con].mean()) if con.any() else 1.0,
+        "prior_weighted_coverage": float(q[covered].sum() / max(q[observable].sum(), 1e-12)) if observable.any() else 1.0,
+        "mean_views_per_sample_chosen": float(cov[observable].mean()) if observable.any() else 0.0,
+        "uncovered_after_removal": fine.uncovered,
+        "checked_after_removal": fine.checked,
+        "units_added_by_check": fine.added,
+        "units_dropped_by_check": fine.dropped,
+    })
 
 
 def ground_below(mesh: Mesh, xy: np.ndarray) -> np.ndarray:
@@ -459,6 +502,15 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
     samples = sample_mesh(mesh, prior, planning.sample_spacing_m, seed=planning.seed)
     if len(samples) == 0:
         raise ValueError("the scene has no upward-facing surface to sample")
+
+    # coarse-to-fine (planning.coverage): the removal runs on a thinned subset of the samples
+    coarse_m = getattr(planning, "removal_spacing_m", None)
+    coarse = coarse_m is not None and float(coarse_m) > float(planning.sample_spacing_m)
+    if coarse:
+        kept, rep = thin_samples(samples.points, samples.normals, float(coarse_m))
+        rs = samples.subset(kept)
+    else:
+        rs = samples
     timings["samples"] = time.perf_counter() - t
 
     t = stage("candidates")
@@ -470,38 +522,59 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
     t = stage("visibility")
     scene = mesh.raycasting_scene()
     params = VisibilityParams.from_config(planning)
+
+    def visibility(pts: np.ndarray, nrm: np.ndarray, views: ViewSet) -> tuple[sparse.csc_matrix, np.ndarray]:
+        return position_visibility(pts, nrm, views, camera, params, scene, method=visibility_method)
+
+    def removal_units(mask: sparse.spmatrix, table: np.ndarray) -> sparse.csc_matrix:
+        # five: one column per position = station (views_at gives each station its own
+        # position); gimbal: one per view, straight from the position masks
+        return slot_counts(mask) if rig.kind == "five" else view_matrix(mask, table, len(candidates))
+
+    mask, table = visibility(rs.points, rs.normals, candidates)
+    units = removal_units(mask, table)
     if rig.kind == "five":
-        # one column per position = station (views_at gives each station its own position)
-        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene,
-                                          method=visibility_method)
-        units = slot_counts(mask)
         unit_of_view = np.empty(len(candidates), np.int64)
         valid = table >= 0
         unit_of_view[table[valid]] = np.nonzero(valid)[0]
     else:
-        # the gimbal's unit is a view: the per-view matrix straight from the position masks
-        mask, table = position_visibility(samples.points, samples.normals, candidates, camera, params, scene,
-                                          method=visibility_method)
-        units = view_matrix(mask, table, len(candidates))
         unit_of_view = np.arange(len(candidates))
     timings["visibility"] = time.perf_counter() - t
-
     # one mask entry per (sample, position): where each position is one station, a sample's
     # observing stations are its mask entries
     slot_station = candidates.station[np.where(table >= 0, table, table[:, :1])]
     one_station = bool((slot_station == slot_station[:, :1]).all()) and len(np.unique(slot_station[:, 0])) == len(table)
-    seeing = np.bincount(mask.indices, minlength=len(samples)) if one_station else None
+    seeing = np.bincount(mask.indices, minlength=len(rs)) if one_station else None
+    fine: list[FineCoverage] = []
+    if coarse:
+        rep_seeing = seeing if seeing is not None else observing_stations(units, candidates.station, unit_of_view)
+        station_xyz = candidates.positions[np.where(table >= 0, table, table[:, :1])[:, 0]]
+
+        def check_fine(keep: np.ndarray) -> np.ndarray:
+            keep, result = check_coverage(
+                keep, unit_of_view, samples, rep, rep_seeing[rep], sparse.csr_matrix(mask), station_xyz,
+                planning.min_observers, planning.omega,
+                visibility=lambda idx, views: visibility(samples.points[idx], samples.normals[idx],
+                                                         candidates if views is None else candidates.subset(views)),
+                removal_units=removal_units, per_view=view_matrix,
+                occluded=lambda p, n, c: occluded(scene, p, n, c))
+            fine.append(result)
+            return keep
     if home is None:
         home = default_home(mesh)
     stage("removal")
-    path = select_and_tour(samples, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
+    path = select_and_tour(rs, candidates, units, unit_of_view, rig.kind, np.asarray(home, dtype=np.float64),
                            planning.omega, planning.tsp_time_limit_s, planning.min_observers,
                            bool(getattr(planning, "local_improvement", False)) if improve is None else bool(improve),
-                           stations_seeing=seeing, tsp_search=getattr(planning, "tsp_search", "descent"))
+                           stations_seeing=seeing, tsp_search=getattr(planning, "tsp_search", "descent"),
+                           refine=check_fine if coarse else None)
     timings.update(path.timings)
     t = time.perf_counter()
     index = path.candidate_index
-    if rig.kind == "five":
+    if coarse:
+        path.vis = fine[-1].chosen_vis(index)
+        _fine_stats(path, samples, fine[-1], len(rs))
+    elif rig.kind == "five":
         path.vis = expand_slots(mask, table, index)
     else:
         path.vis = sparse.csr_matrix(sparse.csc_matrix(units)[:, index]).astype(bool)

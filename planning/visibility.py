@@ -856,6 +856,14 @@ def _cast_occlusions(scene, rays: np.ndarray) -> np.ndarray:
                                  tnear=0.0, tfar=1.0).numpy()
 
 
+def occluded(scene, points: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``(P,)`` condition 4 alone: True where the segment from each sample (``points``,
+    ``normals (P, 3)``) to its camera centre (``centres (P, 3)``) is blocked, by the very
+    rays the visibility matrix casts."""
+    s = np.asarray(points, np.float32).reshape(-1, 3)
+    return _occluded(scene, s, np.asarray(centres, np.float32).reshape(-1, 3) - s, np.asarray(normals).reshape(-1, 3))
+
+
 def _occluded(scene, s: np.ndarray, d: np.ndarray, n: np.ndarray) -> np.ndarray:
     """``(P,)`` True where the segment from sample s toward the camera at s + d is blocked
     (the segment starts 5 cm toward the camera and 1 cm off the surface)."""

@@ -18,7 +18,7 @@ def world(tmp_path_factory):
 
     root = write_box_bundle(tmp_path_factory.mktemp("online") / "b", [(0, 0, 20, 20, 30), (50, 40, 20, 15, 40)], size=240.0)
     bundle = load_bundle(root)
-    cfg = PlanningConfig(sample_spacing_m=4.0)
+    cfg = PlanningConfig(sample_spacing_m=4.0, removal_spacing_m=None)  # the full-resolution prior path
     cam = CameraConfig(width=320, height=240)
     out = {}
     for kind in ("five", "gimbal"):
@@ -214,3 +214,109 @@ def test_an_abandoned_target_ends_its_exploration_and_the_flight_goes_on(world):
     assert modes.count("explore") == 1
     assert p.explored[0]["reason"] == "refuted"
     assert modes[-1] == "final" and p.prior_seen_fraction == 1.0
+
+
+def _crowd_last_stop(p, target):
+    """Fly one stop, hand the target, then put a visited stop 2 m from the nearest top-K
+    candidate (the drone there): that candidate's capture would have no partner at >= 6 m."""
+    v = p.next_view()
+    p.observe(v, target)
+    cand, _ = p._top_k_candidates()
+    d = np.linalg.norm(np.array([p.stop_pos[s] for s in cand]) - p.position, axis=1)
+    c0 = int(cand[int(np.argmin(d))])
+    here = p.stop_pos[c0] + np.array([2.0, 0.0, 0.0])
+    s = p._add_stop(here, p.stop_rot[c0], p.stop_ori[c0], "realtime", -1)
+    p.visited.append(s)
+    p.visited_set.add(s)
+    p.position = here.copy()
+    return c0, cand
+
+
+def test_the_explore_stop_has_a_stereo_partner_when_the_top_k_allows(world):
+    target = _box_target()
+    paper = _planner(world, "five", bridge_spacing_m=None)
+    c0, _ = _crowd_last_stop(paper, target)
+    assert paper.next_view().stop == c0  # the paper's rule: the nearest, 2 m away
+
+    p = _planner(world, "five", bridge_spacing_m=None, pair_baseline_m=(6.0, 80.0), pair_history=1)
+    c0, cand = _crowd_last_stop(p, target)
+    nxt = p.next_view()
+    assert nxt.mode == "explore" and nxt.stop != c0
+    d = np.linalg.norm(np.array([p.stop_pos[s] for s in cand]) - p.position, axis=1)
+    assert 6.0 <= np.linalg.norm(nxt.position - p.position) <= 80.0
+    # the nearest of those with a partner
+    ok = (d >= 6.0) & (d <= 80.0)
+    assert nxt.stop == int(cand[np.flatnonzero(ok)[np.argmin(d[ok])]])
+
+
+def test_the_mission_passes_the_perception_pair_rule_to_the_planner():
+    from mission.config import RevisitConfig
+    from planning.online import OnlineOptions
+
+    cfg = RevisitConfig()
+    opts = cfg.planner_options()
+    assert opts.pair_baseline_m == (6.0, 80.0)
+    assert opts.pair_history == 10  # 48 captures of a five-camera rig
+    assert opts.pad_limit_m == cfg.view_pad_limit
+    kept = cfg.planner_options(OnlineOptions(pair_baseline_m=(1.0, 2.0), pad_limit_m=5.0))
+    assert kept.pair_baseline_m == (1.0, 2.0) and kept.pad_limit_m == 5.0
+
+
+def test_a_far_target_gets_a_bridged_leg_so_its_first_capture_has_a_partner(world):
+    def first_explore(pair):
+        p = _planner(world, "five", bridge_spacing_m=40.0, pair_baseline_m=pair, pair_history=10)
+        flown, events = _fly(p, _box_target(), detect_after=1)
+        i = next(k for k, v in enumerate(flown) if v.mode == "explore")
+        return flown, i, events
+
+    flown, i, _ = first_explore(None)  # the paper's rule: straight there
+    assert flown[i - 1].mode != "bridge"
+    assert np.linalg.norm(flown[i].position - flown[i - 1].position) > 80.0
+
+    flown, i, events = first_explore((6.0, 80.0))
+    assert flown[i - 1].mode == "bridge" and flown[i - 1].n_views == 1
+    assert 6.0 <= np.linalg.norm(flown[i].position - flown[i - 1].position) <= 40.0 + 1e-6
+    assert events and events[0].seen_fraction == 1.0  # the target is still explored to the end
+    assert events[0].views == sum(v.mode == "explore" for v in flown)  # the bridged stop counted as explore
+
+
+def test_state_round_trip_on_a_bridged_explore_leg(world):
+    """A planner restored in the middle of the bridges to a far target flies the rest of
+    them, then the stop over the target as an exploration stop."""
+    from planning.online import OnlinePlanner
+
+    bundle, cfg, cam, paths = world
+    path, rig = paths["five"]
+    p = _planner(world, "five", bridge_spacing_m=40.0, pair_baseline_m=(6.0, 80.0), pair_history=10)
+    target = _box_target()
+    v = p.next_view()
+    p.observe(v, target)
+    v = p.next_view()
+    assert v.mode == "bridge"
+    p.observe(v, target)
+    state = json.loads(json.dumps(p.to_dict()))
+    assert state["leg_target"] == target.id
+    q = OnlinePlanner.from_dict(state, path, bundle.t1.raycasting_scene(), cfg, cam, rig, p.opt)
+    for _ in range(10):
+        a, b = p.next_view(), q.next_view()
+        assert a.stop == b.stop and a.mode == b.mode and np.allclose(a.position, b.position, atol=1e-3)
+        if a.mode == "explore":
+            break
+        p.observe(a, target)
+        q.observe(b, target)
+    assert a.mode == "explore"
+
+
+def test_the_bridges_to_a_target_are_dropped_when_it_ends_on_the_way(world):
+    p = _planner(world, "five", bridge_spacing_m=40.0, pair_baseline_m=(6.0, 80.0), pair_history=10)
+    target = _box_target()
+    v = p.next_view()
+    p.observe(v, target)
+    v = p.next_view()
+    assert v.mode == "bridge" and p._leg and p._leg_goal is not None
+    goal, old_leg = p._leg_goal, list(p._leg)
+    p.observe(v, target)
+    assert p.abandon_target()  # refuted on the way
+    nxt = p.next_view()
+    assert nxt.mode != "explore" and nxt.stop != goal and nxt.stop not in old_leg
+    assert p._leg_target is None and not set(old_leg) & set(p._leg)

@@ -51,6 +51,7 @@ def test_prior_path_keeps_full_coverage_and_removes_views(box_bundle, rig):
     cfg = load_config()
     cfg.rig.kind = rig
     cfg.planning.sample_spacing_m = 4.0
+    cfg.planning.removal_spacing_m = None  # the full-resolution removal (coarse-to-fine: test_planning_coverage.py)
     cfg.planning.min_observers = 1  # the strict rule: every observable sample stays covered
     m = load_bundle(box_bundle).t1
     path = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig)
@@ -147,6 +148,7 @@ def test_min_observers_relaxes_only_fragile_samples(tmp_path, rig):
     cfg = load_config()
     cfg.rig.kind = rig
     cfg.planning.sample_spacing_m = 4.0
+    cfg.planning.removal_spacing_m = None  # the full-resolution removal (coarse-to-fine: test_planning_coverage.py)
     cfg.planning.min_observers = 1
     strict = plan_prior_path(m, cfg.planning, cfg.camera, cfg.rig, improve=True)
     cfg.planning.min_observers = 5
