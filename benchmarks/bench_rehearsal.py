@@ -193,9 +193,12 @@ def main() -> None:
         b = load_bundle(sd)
         con.print(f"[bold]{b.name}[/]: oracle planner ...")
         rows.append(oracle_run(b, cfg, opt))
-        if sd == scenes[0]:  # what the perception-overlap choice costs, and the paper-exact variants
-            import dataclasses
+        import dataclasses
 
+        # the explore-stop partner rule (docs/online.md): (0, inf) makes every recent stop a
+        # partner, i.e. the paper's nearest of the top K, explore legs never bridged
+        rows.append(oracle_run(b, cfg, dataclasses.replace(opt, pair_baseline_m=(0.0, 1e12)), "oracle, no partner rule"))
+        if sd == scenes[0]:  # what the perception-overlap choice costs, and the paper-exact variants
             for label, change in (("oracle, no bridges", {"bridge_spacing_m": None}),
                                   ("oracle, nearest", {"prior_order": "nearest"}),
                                   ("oracle, min-unseen 50", {"min_unseen_samples": 50})):
