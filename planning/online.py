@@ -539,12 +539,12 @@ class OnlinePlanner:
                 cand, gains = self._top_k_candidates()
                 if len(cand):
                     d = np.linalg.norm(np.array([self.stop_pos[s] for s in cand]) - self.position, axis=1)
-                    j = self._nearest(cand, d)
+                    j, partnered = self._nearest(cand, d)
                     s = int(cand[j])
                     if s < self.n_prior_stops and s in self.pending:
                         self.pending.remove(s)
                     self.mode_counts["explore"] += 1
-                    if self.opt.pair_baseline_m is not None and self.visited and not self._has_partner(s):
+                    if not partnered and self.visited:
                         # a far target (no recent stop within the pair baseline): bridge the leg
                         # so the first capture over it has a partner
                         planned = self._bridged(s, "explore", float(gains[j]))
@@ -579,14 +579,16 @@ class OnlinePlanner:
                 return True
         return False
 
-    def _nearest(self, cand: np.ndarray, d: np.ndarray) -> int:
-        """Algorithm 2's last step: the top-K candidate nearest the current stop; with
-        ``pair_baseline_m``, the nearest that would have a stereo partner when any would."""
-        if self.opt.pair_baseline_m is not None:
-            ok = np.array([self._has_partner(int(s)) for s in cand])
-            if ok.any():
-                return int(np.argmin(np.where(ok, d, np.inf)))
-        return int(np.argmin(d))
+    def _nearest(self, cand: np.ndarray, d: np.ndarray) -> tuple[int, bool]:
+        """Algorithm 2's last step: the index of the top-K candidate nearest the current stop;
+        with ``pair_baseline_m``, of the nearest that would have a stereo partner when any
+        would. Also whether it would have one (True without ``pair_baseline_m``)."""
+        if self.opt.pair_baseline_m is None:
+            return int(np.argmin(d)), True
+        ok = np.array([self._has_partner(int(s)) for s in cand])
+        if ok.any():
+            return int(np.argmin(np.where(ok, d, np.inf))), True
+        return int(np.argmin(d)), False
 
     def _bridged(self, s: int, mode: str, gain: float | None = None) -> PlannedView:
         """Insert nadir bridge captures on a long leg (``bridge_spacing_m``)."""
