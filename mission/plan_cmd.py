@@ -92,7 +92,8 @@ def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:
         progress.update(task, completed=1)
 
         def on_stage(name: str) -> None:
-            progress.update(task, description=name, completed=stages.index(name))
+            # a sub-stage (the coverage check inside the removal) keeps the count
+            progress.update(task, description=name, **({"completed": stages.index(name)} if name in stages else {}))
             log("stage", name=name)
 
         try:

@@ -551,6 +551,7 @@ def plan_prior_path(mesh: Mesh, planning: PlanningConfig, camera: CameraConfig, 
         station_xyz = candidates.positions[np.where(table >= 0, table, table[:, :1])[:, 0]]
 
         def check_fine(keep: np.ndarray) -> np.ndarray:
+            stage("coverage check")
             keep, result = check_coverage(
                 keep, unit_of_view, samples, rep, rep_seeing[rep], sparse.csr_matrix(mask), station_xyz,
                 planning.min_observers, planning.omega,
