@@ -11,7 +11,7 @@ rig:
 planning:
   safe_height_m: 120.0
   sample_spacing_m: 3.0
-  removal_spacing_m: null  # e.g. 6: the removal on samples 6 m apart, checked on all (about 3x faster at 0.8 km², planning.coverage)
+  removal_spacing_m: null  # e.g. 6: the removal on samples 6 m apart, checked on all (1.7-2.8x faster at 0.8 km², planning.coverage)
   prior_radius_m: 15.0
   min_observers: 20   # samples fewer candidate stations see are not a hard coverage constraint (docs/planning.md)
   realtime_radius_m: 5.0

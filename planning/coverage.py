@@ -1,5 +1,5 @@
-"""Coarse-to-fine coverage for the prior path (supplementary B's hard constraint, kept exactly
-while the greedy removal runs on fewer samples).
+"""Coarse-to-fine coverage for the prior path (supplementary B's hard constraint, kept for every
+constrained sample while the greedy removal runs on fewer samples).
 
 The removal (``planning.prior_path.greedy_removal``) needs the visibility of every sample
 from every candidate station: at 3 m spacing on 0.8 km^2 that is ~59 M occlusion rays, most
@@ -8,7 +8,7 @@ of the planning time. Neighbouring samples are seen by nearly the same stations,
   1. ``thin_samples``: the removal runs on a subset of S_prior about ``coarse`` metres apart
      (one sample per voxel of that side and per dominant normal direction, so walls keep
      their samples beside roofs), with the visibility of all candidates to that subset;
-  2. the visibility of *all* samples from the chosen units only (~10-15 % of the stations)
+  2. the visibility of *all* samples from the chosen units only (~7 % of the stations on city-900)
      shows which samples the chosen set leaves unobserved;
   3. a sample counts as constrained when its representative (the kept sample of its voxel
      and axis) was: seen by >= ``min_observers`` stations, the removal's rule. Only the
