@@ -70,13 +70,18 @@ def building_groups(mesh: Mesh) -> np.ndarray:
     _, pos_id = np.unique(key, return_inverse=True)
     obj = np.repeat(mesh.face_object[fb], 3).astype(np.int64)
     _, vid = np.unique(pos_id.reshape(-1) * (int(obj.max()) + 1) + obj, return_inverse=True)
-    vid = vid.reshape(-1)
-    nf, nv = len(fb), int(vid.max()) + 1
-    rows = np.repeat(np.arange(nf), 3)
-    inc = sparse.csr_matrix((np.ones(3 * nf, np.int8), (rows, vid)), shape=(nf, nv))
-    graph = sparse.bmat([[None, inc], [inc.T, None]], format="csr")
-    _, comp = connected_components(graph, directed=False)
-    out[fb] = comp[:nf]
+    vid = vid.reshape(-1, 3)
+    nf = len(fb)
+    # two edges per face join its three vertices: components of that vertex graph (weak
+    # connectivity, no transpose built) are the building parts; a face takes its first vertex's
+    graph = sparse.coo_matrix((np.ones(2 * nf, np.int8), (vid[:, :2].reshape(-1), vid[:, 1:].reshape(-1))),
+                              shape=(int(vid.max()) + 1,) * 2).tocsr()
+    _, comp = connected_components(graph, directed=True, connection="weak")
+    # numbered in the order of each building's first face
+    _, first, inv = np.unique(comp[vid[:, 0]], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    out[fb] = rank[inv.reshape(-1)]
     return out
 
 

@@ -41,3 +41,45 @@ def test_bad_labels_are_clear_errors():
         label_priors(np.array([0, 9]), None, PriorsConfig())
     with pytest.raises(ValueError, match="must match"):
         label_priors(np.array([0, 6]), np.zeros(3), PriorsConfig())
+
+
+def test_building_groups_join_split_vertices_and_keep_objects_apart():
+    """A building is a connected group of building faces of one object, vertices merged by
+    position: a wall and a roof exported with their own (coincident) vertices are one
+    building; a second box of the same object standing apart is another; a third object
+    touching the first box stays apart; terrain faces belong to none."""
+    import trimesh
+
+    from planning.priors import building_groups
+    from planning.scene import Mesh
+
+    def box(c, e):
+        b = trimesh.creation.box(e)
+        b.apply_translation(c)
+        return b
+
+    walls = box((0, 0, 10), (10, 10, 20))
+    roof = box((0, 0, 21), (10, 10, 2))  # touches the walls' top at z = 20 (own vertices)
+    apart = box((40, 0, 5), (6, 6, 10))
+    other = box((10, 0, 5), (10, 10, 10))  # shares the x = 5 face plane with the walls
+    ground = box((0, 0, -0.5), (100, 100, 1))
+    parts = [(walls, 0, "building"), (roof, 0, "building"), (apart, 0, "building"),
+             (other, 1, "building"), (ground, 2, "terrain")]
+    verts, faces, labels, objs, off = [], [], [], [], 0
+    for g, obj, lab in parts:
+        verts.append(g.vertices)
+        faces.append(g.faces + off)
+        off += len(g.vertices)
+        labels.append(np.full(len(g.faces), LABEL_ID[lab], np.int8))
+        objs.append(np.full(len(g.faces), obj, np.int32))
+    V, F = np.concatenate(verts), np.concatenate(faces).astype(np.int32)
+    m = Mesh(V, F, np.concatenate(labels), np.zeros(len(F), np.int32), np.full((len(V), 2), np.nan, np.float32),
+             np.ones((len(V), 4), np.float32), [], np.concatenate(objs), ["a", "b", "ground"])
+    g = building_groups(m)
+    n = [len(p[0].faces) for p in parts]
+    sl = np.split(g, np.cumsum(n)[:-1])
+    assert all(len(np.unique(s)) == 1 for s in sl)
+    w, r, a, o, t = (int(s[0]) for s in sl)
+    assert w == r == 0  # the first face's building is numbered 0
+    assert len({w, a, o}) == 3 and t == -1
+    assert g.max() == 2
