@@ -117,6 +117,29 @@ def _demo_bundle() -> Path:
     return Path(demo_bundle())
 
 
+def rehearsal_view_plane(cfg, top_z: float, home: np.ndarray):
+    """``(cfg, plane)``: a rehearsal flies the view plane ``planning.safe_height_m`` (paper
+    Sec. 4, h), raised where it would clear the T1 scene's highest point ``top_z`` by less
+    than ``vehicle.min_clearance_m`` (a site with taller towers, or whose ground lies well
+    above the bundle's origin), to the nearest metre above ``top_z + min_clearance_m``;
+    ``plane`` says what was configured and what is flown (summary.json ``view_plane``).
+    A raised plane above ``vehicle.max_altitude_m`` over home is a ``RevisitError``. Field
+    commands (``plan``, ``fly``) never raise the plane: they refuse (``check_envelope``)."""
+    P, v = cfg.planning, cfg.vehicle
+    need = float(top_z) + float(v.min_clearance_m)
+    h = float(P.safe_height_m)
+    raised = h < need
+    if raised:
+        h = float(np.ceil(need))
+        if h - float(home[2]) > v.max_altitude_m:
+            raise RevisitError(f"the scene's highest point is {top_z:.1f} m: a view plane clearing it by "
+                               f"vehicle.min_clearance_m ({v.min_clearance_m:g} m) lies {h - float(home[2]):.1f} m "
+                               f"above home, over vehicle.max_altitude_m ({v.max_altitude_m:g} m)")
+        cfg = cfg.model_copy(update={"planning": P.model_copy(update={"safe_height_m": h})})
+    return cfg, {"configured_m": float(P.safe_height_m), "flown_m": h, "scene_top_m": round(float(top_z), 2),
+                 "raised": bool(raised)}
+
+
 def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method: str = "revisit",
                   *, options=None, max_stops: int | None = None, quiet: bool = False, report: bool = True,
                   watch: bool = False) -> dict:
@@ -145,13 +168,19 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     if bundle.t2 is None:
         raise RevisitError(f"{scene_dir}: a rehearsal needs the T2 world (t2 in scene.yaml)")
     out = Path(out)
+    home = np.asarray(cfg.vehicle.home_enu, dtype=np.float64) if cfg.vehicle.home_enu is not None else default_home(bundle.t1)
+    cfg, plane = rehearsal_view_plane(cfg, float(bundle.t1.vertices[:, 2].max()), home)
     _prepare_out(out)
     (out / MARKER).write_text(json.dumps({"scene": str(scene_dir), "method": method}))
     dump_config(cfg, out / "config.resolved.yaml")
     journal = Journal(out)
     journal.record("start", scene=bundle.name, method=method, scene_dir=str(scene_dir))
+    if plane["raised"]:
+        console.print(f"[yellow]planning.safe_height_m {plane['configured_m']:g} m clears the scene's highest point "
+                      f"({plane['scene_top_m']:.1f} m) by less than vehicle.min_clearance_m: this rehearsal flies "
+                      f"at {plane['flown_m']:g} m[/yellow]")
+        journal.record("view_plane", **plane)
     P, cam, rig = cfg.planning, cfg.camera, cfg.rig
-    home = np.asarray(cfg.vehicle.home_enu, dtype=np.float64) if cfg.vehicle.home_enu is not None else default_home(bundle.t1)
     ground_z = float(np.percentile(bundle.t1.vertices[:, 2], 5))
 
     # ---------------------------------------------------------------- plan
@@ -332,6 +361,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
                      "perception_frame_mean": round(float(np.mean(frame_times)), 4) if frame_times else 0.0},
         "rig": rig.kind,
         "home_enu": [round(float(c), 3) for c in home],
+        "view_plane": plane,
     }
     if planner is not None:
         summary["planner"] = {"modes": planner.mode_counts, "explored": [{k: v for k, v in e.items() if k != "hull"} for e in planner.explored],

@@ -85,6 +85,36 @@ def test_baseline_runs_through_the_same_loop(scene_and_config):
     assert s["prior_views"] % 4 == 0
 
 
+def test_a_view_plane_too_low_for_the_scene_is_raised_and_reported(scene_and_config, tmp_path):
+    """A site whose highest point (the 30 m box) the configured 40 m plane clears by less than
+    vehicle.min_clearance_m (20 m) is flown at 50 m, said in summary.json, the log and the
+    resolved config; a plane that would then exceed vehicle.max_altitude_m is refused."""
+    from mission.errors import RevisitError
+    from mission.rehearsal import run_rehearsal
+
+    root, cfg, d = scene_and_config
+    base = yaml.safe_load(cfg.read_text())
+    base["planning"]["safe_height_m"] = 40.0
+    base["vehicle"]["min_clearance_m"] = 20.0
+    low = tmp_path / "low.yaml"
+    low.write_text(yaml.safe_dump(base))
+    out = tmp_path / "raised"
+    s = run_rehearsal(root, low, out, method="rd3", max_stops=2, quiet=True, report=False)
+    assert s["view_plane"] == {"configured_m": 40.0, "flown_m": 50.0, "scene_top_m": 30.0, "raised": True}
+    assert yaml.safe_load((out / "config.resolved.yaml").read_text())["planning"]["safe_height_m"] == s["view_plane"]["flown_m"]
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert any(r["kind"] == "view_plane" for r in log)
+    stops = [r for r in log if r["kind"] == "view"]
+    assert stops and all(abs(r["position_enu"][2] - s["view_plane"]["flown_m"]) < 0.5 for r in stops)
+    # the configured plane is kept where it clears the scene
+    s2 = run_rehearsal(root, cfg, tmp_path / "kept", method="rd3", max_stops=1, quiet=True, report=False)
+    assert s2["view_plane"]["raised"] is False and s2["view_plane"]["flown_m"] == 70.0
+    base["vehicle"]["max_altitude_m"] = 45.0
+    low.write_text(yaml.safe_dump(base))
+    with pytest.raises(RevisitError, match="max_altitude_m"):
+        run_rehearsal(root, low, tmp_path / "too-high", method="rd3", max_stops=1, quiet=True, report=False)
+
+
 def test_rehearsal_user_errors(scene_and_config, tmp_path):
     from conftest import write_box_bundle
     from mission.errors import RevisitError
