@@ -74,7 +74,7 @@ def building_groups(mesh: Mesh) -> np.ndarray:
     nf = len(fb)
     # two edges per face join its three vertices: components of that vertex graph (weak
     # connectivity, no transpose built) are the building parts; a face takes its first vertex's
-    graph = sparse.coo_matrix((np.ones(2 * nf, np.int8), (vid[:, :2].reshape(-1), vid[:, 1:].reshape(-1))),
+    graph = sparse.coo_matrix((np.ones(2 * nf, np.int32), (vid[:, :2].reshape(-1), vid[:, 1:].reshape(-1))),
                               shape=(int(vid.max()) + 1,) * 2).tocsr()
     _, comp = connected_components(graph, directed=True, connection="weak")
     # numbered in the order of each building's first face
