@@ -56,7 +56,8 @@ def check_envelope(cfg: RevisitConfig, home: np.ndarray, top_z: float) -> None:
                            f"vehicle.max_altitude_m ({v.max_altitude_m} m)")
     if p.safe_height_m - top_z < v.min_clearance_m:
         raise RevisitError(f"planning.safe_height_m ({p.safe_height_m} m) clears the scene's highest point "
-                           f"({top_z:.1f} m) by less than vehicle.min_clearance_m ({v.min_clearance_m} m)")
+                           f"({top_z:.1f} m) by less than vehicle.min_clearance_m ({v.min_clearance_m} m): "
+                           f"set it to at least {np.ceil(top_z + v.min_clearance_m):.0f} m")
 
 
 def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:

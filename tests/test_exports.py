@@ -112,7 +112,7 @@ def test_bad_inputs_give_clear_errors(tmp_path, box_bundle):
     assert r.exit_code == 2 and "safe_hieght_m" in r.output
     low = tmp_path / "low.yaml"
     low.write_text("planning:\n  safe_height_m: 55\n")
-    with pytest.raises(RevisitError, match="min_clearance_m"):
+    with pytest.raises(RevisitError, match=r"min_clearance_m .*: set it to at least \d+ m"):
         run_plan(box_bundle, low, tmp_path / "o2")
     with pytest.raises(SceneError):
         run_plan(tmp_path, None, tmp_path / "o3")
