@@ -25,6 +25,7 @@ minutes on 2 cores. Without it the rehearsal rows are flown too (tens of minutes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -193,8 +194,6 @@ def main() -> None:
         b = load_bundle(sd)
         con.print(f"[bold]{b.name}[/]: oracle planner ...")
         rows.append(oracle_run(b, cfg, opt))
-        import dataclasses
-
         # the explore-stop partner rule (docs/online.md): (0, inf) makes every recent stop a
         # partner, i.e. the paper's nearest of the top K, explore legs never bridged
         rows.append(oracle_run(b, cfg, dataclasses.replace(opt, pair_baseline_m=(0.0, 1e12)), "oracle, no partner rule"))

@@ -47,6 +47,12 @@ def geofence_polygon(xy: np.ndarray, margin: float) -> np.ndarray:
     return np.asarray(hull.exterior.coords)[:-1]
 
 
+def clearing_plane(cfg: RevisitConfig, top_z: float) -> float:
+    """The lowest view plane (whole metres, ENU z) that clears the scene's highest point
+    ``top_z`` by ``vehicle.min_clearance_m``."""
+    return float(np.ceil(top_z + cfg.vehicle.min_clearance_m))
+
+
 def check_envelope(cfg: RevisitConfig, home: np.ndarray, top_z: float) -> None:
     """The view plane must clear the scene by min_clearance and stay under max_altitude."""
     v, p = cfg.vehicle, cfg.planning
@@ -57,7 +63,7 @@ def check_envelope(cfg: RevisitConfig, home: np.ndarray, top_z: float) -> None:
     if p.safe_height_m - top_z < v.min_clearance_m:
         raise RevisitError(f"planning.safe_height_m ({p.safe_height_m} m) clears the scene's highest point "
                            f"({top_z:.1f} m) by less than vehicle.min_clearance_m ({v.min_clearance_m} m): "
-                           f"set it to at least {np.ceil(top_z + v.min_clearance_m):.0f} m")
+                           f"set it to at least {clearing_plane(cfg, top_z):.0f} m")
 
 
 def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:

@@ -117,27 +117,28 @@ def _demo_bundle() -> Path:
     return Path(demo_bundle())
 
 
-def rehearsal_view_plane(cfg, top_z: float, home: np.ndarray):
+def rehearsal_view_plane(cfg: RevisitConfig, top_z: float, home: np.ndarray) -> tuple[RevisitConfig, dict]:
     """``(cfg, plane)``: a rehearsal flies the view plane ``planning.safe_height_m`` (paper
     Sec. 4, h), raised where it would clear the T1 scene's highest point ``top_z`` by less
     than ``vehicle.min_clearance_m`` (a site with taller towers, or whose ground lies well
-    above the bundle's origin), to the nearest metre above ``top_z + min_clearance_m``;
-    ``plane`` says what was configured and what is flown (summary.json ``view_plane``).
-    A raised plane above ``vehicle.max_altitude_m`` over home is a ``RevisitError``. Field
-    commands (``plan``, ``fly``) never raise the plane: they refuse (``check_envelope``)."""
-    P, v = cfg.planning, cfg.vehicle
-    need = float(top_z) + float(v.min_clearance_m)
-    h = float(P.safe_height_m)
-    raised = h < need
+    above the bundle's origin) to ``plan_cmd.clearing_plane``; ``plane`` says what was
+    configured and what is flown (summary.json ``view_plane``). A raised plane must pass
+    ``plan_cmd.check_envelope`` (over ``vehicle.max_altitude_m`` above home: a
+    ``RevisitError``). Field commands (``plan``, ``fly``) never raise the plane: they refuse."""
+    from mission.plan_cmd import check_envelope, clearing_plane
+
+    configured = float(cfg.planning.safe_height_m)
+    need = clearing_plane(cfg, top_z)
+    raised = configured < need
     if raised:
-        h = float(np.ceil(need))
-        if h - float(home[2]) > v.max_altitude_m:
-            raise RevisitError(f"the scene's highest point is {top_z:.1f} m: a view plane clearing it by "
-                               f"vehicle.min_clearance_m ({v.min_clearance_m:g} m) lies {h - float(home[2]):.1f} m "
-                               f"above home, over vehicle.max_altitude_m ({v.max_altitude_m:g} m)")
-        cfg = cfg.model_copy(update={"planning": P.model_copy(update={"safe_height_m": h})})
-    return cfg, {"configured_m": float(P.safe_height_m), "flown_m": h, "scene_top_m": round(float(top_z), 2),
-                 "raised": bool(raised)}
+        cfg = cfg.model_copy(update={"planning": cfg.planning.model_copy(update={"safe_height_m": need})})
+        try:
+            check_envelope(cfg, home, top_z)
+        except RevisitError as exc:
+            raise RevisitError(f"the scene's highest point is {top_z:.1f} m, so the {configured:g} m view plane "
+                               f"was raised to {need:g} m to clear it by vehicle.min_clearance_m, but: {exc}") from None
+    return cfg, {"configured_m": configured, "flown_m": float(cfg.planning.safe_height_m),
+                 "scene_top_m": round(float(top_z), 2), "raised": bool(raised)}
 
 
 def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method: str = "revisit",
