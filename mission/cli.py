@@ -82,6 +82,19 @@ def scene_from_footprints(
     _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed)
 
 
+@scene_app.command("blocks")
+def scene_blocks(
+    out: Path = typer.Option(..., "--out", "-o", help="bundle folder to write"),
+    blocks: int = typer.Option(3, "--blocks", help="blocks per side (84 x 68 m each, 18 m streets)"),
+    changes: int = typer.Option(5, "--changes", help="number of ground-truth changes"),
+    seed: int = typer.Option(0, "--seed", help="random seed"),
+) -> None:
+    """A city centre of perimeter blocks: neighbours share walls (footprints kept beside it)."""
+    from mission.world.synth import blocks_bundle
+
+    _run(blocks_bundle, out, n_blocks=blocks, n_changes=changes, seed=seed)
+
+
 @app.command()
 def rehearse(
     scene_dir: Optional[Path] = typer.Argument(None, help="scene bundle with t2 (default: the bundled demo scene)"),

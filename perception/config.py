@@ -99,6 +99,11 @@ class DetectionParams:
     default; the silhouettes never feed extraction)"""
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
+    split_by_building: bool = True
+    """a cluster completed with two or more T1 buildings becomes one change per building
+    (``extract.split_by_building``): neighbours that share a wall -- a removed building
+    beside an extended one in a perimeter block -- are one DBSCAN cluster, while the
+    ground truth is one volume per changed building"""
     voxel_m: float = 1.0
     vegetation_evidence: bool = False
     """T1 vegetation inside a mask counts as removal evidence (off: trees differ with the

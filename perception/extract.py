@@ -339,6 +339,26 @@ class BuildingObjects:
     def points_of(self, group: int) -> np.ndarray:
         return self.points[self.group == group]
 
+    def new_structure(self, points: np.ndarray, ground: GroundModel, threshold_m: float, over_m: float = 1.0) -> np.ndarray:
+        """``(N,) bool``: ``points`` standing where T1 has nothing -- off every building's
+        plan (within ``over_m``) and ``threshold_m`` over the terrain, or over a building
+        and ``threshold_m`` over its top."""
+        from scipy.spatial import cKDTree
+
+        points = np.asarray(points, np.float64)
+        if self.tree is None or not len(points):
+            return np.zeros(len(points), bool)
+        if getattr(self, "_xy_tree", None) is None:
+            self._xy_tree = cKDTree(self.points[:, :2])
+        if getattr(self, "_tops", None) is None:
+            self._tops = np.full(int(self.group.max()) + 1, -np.inf)
+            np.maximum.at(self._tops, self.group, self.points[:, 2])
+        d, idx = self._xy_tree.query(points[:, :2], k=1, distance_upper_bound=over_m)
+        over = np.isfinite(d)
+        top = np.where(over, self._tops[self.group[np.minimum(idx, len(self.group) - 1)]], -np.inf)
+        return np.where(over, points[:, 2] > top + threshold_m,
+                        points[:, 2] - ground.height(points) > threshold_m)
+
     def over_others(self, points: np.ndarray, allowed: list[int], radius_m: float = 1.5) -> np.ndarray:
         """``(N,) bool``: points whose plan position is within ``radius_m`` of a building
         not in ``allowed`` (over its roof or against its walls)."""
@@ -725,40 +745,160 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                     Qs = np.concatenate([Qs, np.ones(len(R), np.int8)])
         if len(Q) < params.min_cluster_points:
             continue
-        gz = ground.height(Q)
-        above = Q[:, 2] - gz
-        # uncovered ground at ground level carries no volume; outside the old structure
-        # (mask and triangulation noise) it only widens the hull
-        flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
-        if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
-            Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
-        t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
-        t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
-        t2_added = int((Qs == 1).sum())
-        # fill down to the ground: the change volume reaches the terrain (and up to it
-        # from below: an excavation's volume is between the old and the new surface)
-        off = np.abs(above) > 1.0
-        down = Q[off].copy()
-        down[:, 2] = gz[off]
-        full = np.concatenate([Q, down]) if len(down) else Q
-        completed: list[int] = []
+        completed: list[int] | None = None
         if buildings is not None and params.complete_buildings:
-            completed = buildings.touching(full, new_structure=new, roof_extent=free_roof)
-            if completed:
-                full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
-        vol = hull_volume(full)
-        if vol < params.min_change_volume_m3:
-            continue
-        if t2_added >= 2 * max(t1_raised, 1) or (t2_added > 0 and t1_raised == 0):
-            kind = "added"
-        elif t1_raised >= 2 * max(t2_added, 1) or (t1_raised > 0 and t2_added == 0):
-            kind = "removed"
-        else:
-            kind = "mixed"
-        evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
-                    "points": int(len(Q)), "completed": completed}
-        clusters.append(ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy()))
+            completed = buildings.touching(_filled(Q, Qs, ground, params)[0], new_structure=new,
+                                           roof_extent=free_roof)
+        parts = [(Q, Qs, completed)]
+        if completed and len(completed) > 1 and params.split_by_building:
+            parts = _building_parts(Q, Qs, completed, buildings, ground, params, free_roof)
+        for Qp, Qps, own in parts:
+            c = _change_cluster(Qp, Qps, own, buildings, ground, params, cameras)
+            if c is not None:
+                clusters.append(c)
     return clusters
+
+
+def _filled(Q: np.ndarray, Qs: np.ndarray, ground: GroundModel, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(full, Q, Qs)``: a cluster's points without uncovered ground at ground level
+    (no volume; outside the old structure it only widens the hull), and ``full`` those
+    filled down to the ground: the change volume reaches the terrain (and up to it from
+    below: an excavation's volume is between the old and the new surface)."""
+    gz = ground.height(Q)
+    above = Q[:, 2] - gz
+    flat2 = (Qs == 2) & (np.abs(above) <= params.range_threshold_m)
+    if flat2.any() and (~flat2).sum() >= params.min_cluster_points:
+        Q, Qs, gz, above = Q[~flat2], Qs[~flat2], gz[~flat2], above[~flat2]
+    off = np.abs(above) > 1.0
+    down = Q[off].copy()
+    down[:, 2] = gz[off]
+    return (np.concatenate([Q, down]) if len(down) else Q), Q, Qs
+
+
+def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, buildings: BuildingObjects | None,
+                    ground: GroundModel, params, cameras: np.ndarray) -> ChangeCluster | None:
+    """One change from its points ``Q`` with sources ``Qs`` (0 T1 raised, 1 T2 added, 2 T2
+    behind T1), filled down (``_filled``) and completed with the T1 buildings
+    ``completed`` (step 4); None when under ``min_cluster_points`` or the volume limit."""
+    if len(Q) < params.min_cluster_points:
+        return None
+    full, Q, Qs = _filled(Q, Qs, ground, params)
+    above = Q[:, 2] - ground.height(Q)
+    t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
+    t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
+    t2_added = int((Qs == 1).sum())
+    completed = list(completed or [])
+    if completed:
+        full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
+    vol = hull_volume(full)
+    if vol < params.min_change_volume_m3:
+        return None
+    if t2_added >= 2 * max(t1_raised, 1) or (t2_added > 0 and t1_raised == 0):
+        kind = "added"
+    elif t1_raised >= 2 * max(t2_added, 1) or (t1_raised > 0 and t2_added == 0):
+        kind = "removed"
+    else:
+        kind = "mixed"
+    evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
+                "points": int(len(Q)), "completed": completed}
+    return ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy())
+
+
+def area_building_changes(core: np.ndarray, ground: GroundModel, buildings: BuildingObjects | None,
+                          params) -> list[ChangeCluster] | None:
+    """Step 4 over a whole change area at the end of a flight: the area's evidence ``core
+    (N, 3)`` (its clusters' points before the fill and the completion, from every frame
+    that updated it) as one change per T1 building when it involves two or more
+    (``_building_parts``), each filled down and completed with its building; None when it
+    stays one change. The tracker joins areas that touch (paper: the union branch), and
+    neighbours in a perimeter block share walls, so a removed building beside an extended
+    one is tracked as one area even when every frame extracted them apart. The core keeps
+    no sources, so they are read from the geometry: a point off every T1 building's plan
+    or over its roof, ``range_threshold_m`` above the terrain or the roof, is new structure
+    (1); any other T1 raised (0)."""
+    if buildings is None or buildings.tree is None or len(core) < 2 * params.min_cluster_points:
+        return None
+    core = np.asarray(core, np.float64)
+    Qs = buildings.new_structure(core, ground, params.range_threshold_m).astype(np.int8)
+    completed = buildings.touching(_filled(core, Qs, ground, params)[0], new_structure=core[Qs == 1])
+    if len(completed) < 2:
+        return None
+    parts = _building_parts(core, Qs, completed, buildings, ground, params, np.zeros((0, 3)))
+    if len(parts) < 2:
+        return None
+    out = [_change_cluster(Q, Qp, own, buildings, ground, params, np.zeros((0, 3))) for Q, Qp, own in parts]
+    out = [c for c in out if c is not None]
+    return out if len(out) >= 2 else None
+
+
+def _building_parts(Q: np.ndarray, Qs: np.ndarray, completed: list[int], buildings: BuildingObjects,
+                    ground: GroundModel, params, free_roof: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, list[int]]]:
+    """``[(Q, Qs, completed), ...]``: a cluster that involves several T1 buildings as one
+    change per building (``split_by_building``). A part keeps its building only when the
+    completion rule (``BuildingObjects.touching``) still names it from the part's own
+    points; a part it does not name -- a removal mask's spill across a shared wall onto
+    the unchanged neighbour's roof edge -- stays with the largest named part, without its
+    building. No part named: the cluster as it was."""
+    from scipy.spatial import cKDTree
+
+    pieces = split_by_building(Q, buildings, completed, params.cluster_eps_m, params.min_cluster_points)
+    if len(pieces) < 2:
+        return [(Q, Qs, completed)]
+    named, loose = [], np.zeros(len(Q), bool)
+    for sel, own in pieces:
+        Qp, Qps = Q[sel], Qs[sel]
+        roof = free_roof
+        if len(roof):
+            d, _ = cKDTree(Qp).query(roof, k=1, distance_upper_bound=0.5)
+            roof = roof[np.isfinite(d)]
+        hit = buildings.touching(_filled(Qp, Qps, ground, params)[0], new_structure=Qp[Qps == 1], roof_extent=roof)
+        own = [g for g in own if g in hit]
+        if own:
+            named.append((sel, own))
+        else:
+            loose |= sel
+    if not named:
+        return [(Q, Qs, completed)]
+    big = int(np.argmax([sel.sum() for sel, _ in named]))
+    named[big] = (named[big][0] | loose, named[big][1])
+    return [(Q[sel], Qs[sel], own) for sel, own in named]
+
+
+def split_by_building(Q: np.ndarray, buildings: BuildingObjects, completed: list[int], eps_m: float,
+                      min_points: int, over_m: float = 1.0, contact_m: float = 2.0) -> list[tuple[np.ndarray, list[int]]]:
+    """``[(selection (N,) bool, [building]), ...]``: a cluster ``Q (N, 3)`` that involves two
+    or more T1 buildings (``completed``, step 4) as one change per building -- the bundle
+    contract's ground truth is one volume per changed building, and neighbours in a
+    perimeter block share walls, so a removed building beside an extended one is one
+    DBSCAN cluster. A point over a building's plan (within ``over_m`` of its points) is its
+    own; the rest (new structure off every T1 roof: a wing, a new annex) goes, by connected
+    pieces (DBSCAN ``eps_m`` in plan), to the building most of the piece's points touch
+    (within ``contact_m``), else the nearest. A building with fewer than ``min_points``
+    points joins the one with the most (a mask's spill onto a neighbour is not a change of
+    its own); one part left: ``[(all, completed)]``."""
+    from scipy.spatial import cKDTree
+
+    D = np.full((len(Q), len(completed)), np.inf)
+    for k, g in enumerate(completed):
+        D[:, k], _ = cKDTree(buildings.points_of(g)[:, :2]).query(Q[:, :2], k=1)
+    owner = np.argmin(D, axis=1)
+    rest = np.flatnonzero(D.min(axis=1) > over_m)
+    if len(rest):
+        flat = np.column_stack([Q[rest, :2], np.zeros(len(rest))])
+        lab = _dbscan(flat, eps_m, 1)
+        for piece in np.unique(lab):
+            idx = rest[lab == piece]
+            touch = (D[idx] <= contact_m).sum(axis=0)
+            owner[idx] = int(np.argmax(touch)) if touch.max() > 0 else int(np.argmin(D[idx].min(axis=0)))
+    count = np.bincount(owner, minlength=len(completed))
+    big = int(np.argmax(count))
+    for k in np.flatnonzero(count < min_points):
+        owner[owner == k] = big
+    keep = [k for k in range(len(completed)) if (owner == k).any()]
+    if len(keep) < 2:
+        return [(np.ones(len(Q), bool), list(completed))]
+    small = [completed[k] for k in range(len(completed)) if count[k] < min_points]
+    return [(owner == k, [completed[k]] + (small if k == big else [])) for k in keep]
 
 
 def nearest_cluster(clusters: list[ChangeCluster], position: np.ndarray) -> int | None:

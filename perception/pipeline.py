@@ -29,8 +29,8 @@ from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
 from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat,
                               stereo_mask)
-from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_occluders,
-                               extract_changes, new_structure_occluders, remember_occluders)
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
+                               area_occluders, extract_changes, new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare,
                                 stereo_range_compare, two_view)
@@ -150,6 +150,13 @@ class ChangePerception:
         chosen = targets if first is None else targets[:first]
         cores = [t.core if len(t.core) else t.points for t in chosen]
         return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
+
+    def building_changes(self, core: np.ndarray) -> list[ChangeCluster] | None:
+        """A change area's evidence as one change per T1 building it involves
+        (``extract.area_building_changes``), or None (one change, or splitting is off)."""
+        if not self.params.split_by_building:
+            return None
+        return area_building_changes(core, self.ground, self.buildings, self.params)
 
     # ------------------------------------------------------------------ validation
     def _validate(self, f: FrameInput) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

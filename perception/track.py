@@ -65,6 +65,8 @@ class Target:
     thinned), before the fill to the ground and the completion with T1 buildings"""
     confirmation: dict | None = None
     """the flight's votes on its evidence (``perception.confirm.Confirmation.as_dict``), once checked"""
+    split_of: int | None = None
+    """the tracked area this one was split from, one change per T1 building (``split_by_building``)"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -75,6 +77,8 @@ class Target:
         out = {"kind": self.kind, "target_id": int(self.id), "support": int(self.support), "updates": int(self.updates)}
         if self.confirmation is not None:
             out["confirmation"] = dict(self.confirmation)
+        if self.split_of is not None:
+            out["split_of"] = int(self.split_of)
         return out
 
 
@@ -198,6 +202,9 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     ``config.flight_confirmation``, confirmed by all its captures (``perception.confirm``:
     the end of a flight; mid-flight writes leave it out)."""
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    if perception is not None and hasattr(perception, "building_changes"):
+        targets = split_by_building(targets, perception.building_changes, tracker)
+    tracker.checked = targets
     confirm = None
     if perception is not None and getattr(config, "flight_confirmation", False):
         from perception.confirm import ConfirmParams
@@ -206,6 +213,30 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
         confirm = lambda ts: perception.confirm_targets(ts, params)  # noqa: E731
     return final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
                          occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
+
+
+def split_by_building(targets: list[Target], parts_of, tracker: "TargetTracker") -> list[Target]:
+    """The areas with each one involving two or more T1 buildings replaced by one per
+    building (``parts_of``: a core -> ``ChangeCluster`` list or None, e.g.
+    ``ChangePerception.building_changes``; ``extract.area_building_changes``). The part with
+    the most evidence keeps the area's id; the others get new ids from ``tracker``. Order
+    kept, parts in place of their area."""
+    out = []
+    for t in targets:
+        parts = parts_of(t.core if len(t.core) else t.points)
+        if not parts:
+            out.append(t)
+            continue
+        parts = sorted(parts, key=lambda c: -_support(c))
+        ids = [t.id] + [tracker.new_id() for _ in parts[1:]]
+        for tid, c in zip(ids, parts):
+            pts = _thin(c.points)
+            V, F, vol = convex_hull(pts)
+            out.append(Target(pts, V, F, c.kind, tid, vol, t.updates,
+                              t.history + [f"split by building {c.evidence.get('completed')} of area {t.id}"],
+                              support=_support(c), seen_from=t.seen_from, core=_thin(c.evidence_points, max_points=20_000),
+                              split_of=t.id))
+    return out
 
 
 def refute_current(tracker: "TargetTracker", perception, config, explore_views: int):
@@ -232,9 +263,11 @@ def refute_current(tracker: "TargetTracker", perception, config, explore_views: 
 def confirmation_log(tracker: "TargetTracker") -> list[dict]:
     """The flight confirmation's record of every area it checked (kept or refuted), for
     the result folder's log."""
-    targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    targets = tracker.checked if tracker.checked is not None else (
+        tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue)
     return [{"target_id": int(t.id), "kind": t.kind, "volume_m3": round(float(t.volume), 1),
-             "centroid_enu": [round(float(c), 2) for c in t.centroid], **t.confirmation}
+             "centroid_enu": [round(float(c), 2) for c in t.centroid], **t.confirmation,
+             **({} if t.split_of is None else {"split_of": int(t.split_of)})}
             for t in targets if t.confirmation is not None]
 
 
@@ -322,6 +355,13 @@ class TargetTracker:
         self._done: list[Target] = []
         self._next_id = 1
         self._last_position = np.zeros(3)
+        self.checked: list[Target] | None = None
+        """the areas ``reported_targets`` last checked (with any split by building)"""
+
+    def new_id(self) -> int:
+        """A fresh area id."""
+        tid, self._next_id = self._next_id, self._next_id + 1
+        return tid
 
     @property
     def current(self) -> Target | None:

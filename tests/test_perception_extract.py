@@ -308,3 +308,32 @@ def test_views_that_could_not_compare_do_not_vote_against_a_change(what):
     assert out[False].points[:, 0].max() < 0  # the sparse points alone: the west third
     hi, lo = out[True].points.max(0), out[True].points.min(0)
     assert hi[0] > 8 and hi[1] > 8 and lo[1] < -8 and hi[0] < 12  # the whole roof
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_neighbours_sharing_a_wall_are_one_change_each(split):
+    # a perimeter block: A (removed) and B (15 m, as tall) share the wall x = 10; B gets a
+    # 12 m deep wing on its south side that reaches 2 m along A's south wall; A's removal
+    # mask spills 2 m across the shared wall onto B's roof. T2 triangulates the wing's roof.
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (20.0, 0.0, 20.0, 20.0, 15.0), (-60.0, 60.0, 10.0, 10.0, 9.0)])
+    wing = box_corners(19.0, -16.0, 22.0, 12.0, 12.0)
+    spill = box_corners(11.0, 0.0, 2.0, 20.0, 15.2)[1::2]  # a strip at roof height
+    views = _views(t1, _silhouette(box_corners(0.0, 0.0, 20.0, 20.0, 15.0), wing, spill),
+                   t2_changed=_roof_grid(10, 28, -20, -12, 12.0))
+    params = DetectionParams(min_cluster_points=10, split_by_building=split)
+    clusters = extract_changes(views, GroundModel(t1), params, buildings=BuildingObjects(t1))
+
+    def over(c, x0, x1):  # the cluster's points over that part of the row's roofs
+        P = c.points
+        return ((P[:, 0] > x0) & (P[:, 0] < x1) & (np.abs(P[:, 1]) < 9) & (P[:, 2] > 14)).any()
+
+    both = [c for c in clusters if over(c, -9, -1) and over(c, 21, 29)]
+    if not split:  # the behaviour before: A's hull took B in
+        assert both
+        return
+    assert not both, "one change took in both neighbours"
+    (a,) = [c for c in clusters if over(c, -9, -1)]
+    assert a.kind == "removed" and len(a.evidence["completed"]) == 1 and a.points[:, 0].max() < 12.5
+    wings = [c for c in clusters if c.evidence["t2_added"] > 100]
+    assert len(wings) == 1 and over(wings[0], 21, 29)  # the wing with its building B
+    assert wings[0].points[:, 1].min() < -20 and wings[0].points[:, 0].max() > 29

@@ -284,3 +284,49 @@ def test_final_targets_drop_what_the_flight_refutes():
     assert [t.id for t in kept] == [1] and asked == [[1, 2]]
     assert kept[0].properties()["confirmation"]["share"] == 0.9 and ghost.confirmation["kept"] is False
     assert [t.id for t in final_targets([real, ghost], min_volume_m3=100.0)] == [1, 2]  # unchecked without it
+
+
+def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
+    # a perimeter block (tests/perception_scenes): A and B share the wall x = 10. A was
+    # removed (its roof in the masks), B got a wing on its south side; the tracker's union
+    # branch joined the two touching areas. At the end each becomes its own change.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from perception_scenes import box_mesh
+
+    from perception.config import DetectionParams
+    from perception.extract import BuildingObjects, GroundModel, area_building_changes
+    from perception.track import confirmation_log, split_by_building
+
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (20.0, 0.0, 20.0, 20.0, 15.0), (-60.0, 60.0, 10.0, 10.0, 9.0)])
+    ground, buildings, params = GroundModel(t1), BuildingObjects(t1), DetectionParams()
+    g = np.mgrid[-9:9.1:1.0, -9:9.1:1.0].reshape(2, -1).T
+    roof_a = np.c_[g, np.full(len(g), 15.0)]  # T1's roof of A, seen gone
+    w = np.mgrid[10:29.1:1.0, -20.5:-10.4:1.0].reshape(2, -1).T
+    wing = np.concatenate([np.c_[w, np.full(len(w), 12.0)], np.c_[w[::3], np.full(len(w[::3]), 6.0)]])
+    core = np.concatenate([roof_a, wing])
+    assert area_building_changes(roof_a, ground, buildings, params) is None  # one building: one change
+    parts = area_building_changes(core, ground, buildings, params)
+    assert parts is not None and len(parts) == 2
+    a, b = sorted(parts, key=lambda c: c.points[:, 0].mean())
+    assert a.kind == "removed" and a.points[:, 0].max() < 10.5 and a.points[:, 2].max() == pytest.approx(15.0, abs=0.6)
+    assert b.kind == "added" and b.points[:, 0].min() > 9.5 and b.points[:, 1].min() < -20 and b.points[:, 1].max() > 9
+    assert a.evidence["completed"] != b.evidence["completed"]
+
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    tr.update([ChangeCluster(core, "mixed", evidence={"points": len(core)})], OVER)
+    tr.update([ChangeCluster(core + 0.1, "mixed", evidence={"points": len(core)})], OVER)
+    (t,) = tr.queue + ([tr.current] if tr.current else [])
+    out = split_by_building([t], lambda c: area_building_changes(c, ground, buildings, params), tr)
+    assert len(out) == 2 and {o.split_of for o in out} == {t.id}
+    assert t.id in {o.id for o in out} and len({o.id for o in out}) == 2
+    assert hull_iou(out[0].points, out[1].points) < 0.05  # two volumes side by side
+    tr.checked = out
+    for o in out:
+        o.confirmation = {"kept": True}
+    assert [r["split_of"] for r in confirmation_log(tr)] == [t.id, t.id]
+    # an area of one building stays as it was (the same object)
+    (same,) = split_by_building([t], lambda c: None, tr)
+    assert same is t

@@ -197,6 +197,29 @@ def test_footprints_bundle(tmp_path):
     assert ext == pytest.approx([22, 16], abs=2.0)  # T1 geometric noise
 
 
+def test_perimeter_blocks_share_walls_and_build_a_bundle(tmp_path):
+    import shapely.geometry as sg
+
+    from mission.world.footprints import layout_from_footprints, perimeter_blocks
+    from mission.world.synth import blocks_bundle
+
+    fc = perimeter_blocks(2, np.random.default_rng(0))
+    assert 30 <= len(fc["features"]) <= 48
+    src = tmp_path / "b.geojson"
+    src.write_text(json.dumps(fc))
+    lay, _ = layout_from_footprints(src, np.random.default_rng(0))
+    polys = [sg.Polygon(b.footprint) for b in lay.buildings]
+    # a common wall: the footprints grown by 0.2 m overlap over 0.4 m x 5 m or more
+    walls = [sum(a.buffer(0.2).intersection(b.buffer(0.2)).area > 2.0 for b in polys if b is not a) for a in polys]
+    assert min(walls) >= 1 and np.mean(walls) >= 1.8  # a ring: each against its neighbours
+    assert all(p.area > 120 for p in polys)
+    with pytest.raises(SceneError, match="blocks must be at least 1"):
+        perimeter_blocks(0, np.random.default_rng(0))
+    out = blocks_bundle(tmp_path / "blocks", n_blocks=1, n_changes=2, seed=1, texture_px=64, quiet=True)
+    b = load_bundle(out)
+    assert len(b.changes) == 2 and (out / "footprints.geojson").is_file()
+
+
 def test_layout_has_low_and_high_buildings_and_varied_roofs():
     from mission.world.synth import make_layout
 

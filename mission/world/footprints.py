@@ -140,3 +140,39 @@ def layout_from_footprints(path: Path, rng: np.random.Generator, margin: float =
         if not near.contains(sg.Point(x, y)):
             lay.trees.append((float(x), float(y), float(rng.uniform(2, 4.5)), float(rng.uniform(6, 14))))
     return lay, {"lat": lat0, "lon": lon0, "alt": 0.0}
+
+
+def perimeter_blocks(n_blocks: int, rng: np.random.Generator, origin: tuple[float, float] = (60.1675, 24.93)) -> dict:
+    """GeoJSON footprints of ``n_blocks`` x ``n_blocks`` perimeter blocks, a European city
+    centre (the contract's example site is Helsinki's Kamppi): blocks of 84 x 68 m between
+    18 m streets, each a ring of buildings 13 m deep around a courtyard, cut into 3-4
+    buildings along the long sides and 2 along the short ones, 4-8 storeys
+    (``building:levels``). Neighbours share walls: a change beside another is the case the
+    grid city of ``synth`` never builds (``perception.split_by_building``)."""
+    if n_blocks < 1:
+        raise SceneError(f"blocks must be at least 1, got {n_blocks}")
+    geo = Geo(float(origin[0]), float(origin[1]), 0.0)
+    bw, bh, street, depth = 84.0, 68.0, 18.0, 13.0
+    feats = []
+
+    def add(x0: float, y0: float, x1: float, y1: float) -> None:
+        enu = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0], [x0, y0, 0.0]])
+        lla = geo.enu2geodetic(enu)
+        feats.append({"type": "Feature", "properties": {"building:levels": int(rng.integers(4, 9))},
+                      "geometry": {"type": "Polygon", "coordinates": [[[float(lo), float(la)] for la, lo in lla[:, :2]]]}})
+
+    half = n_blocks / 2
+    for i in range(n_blocks):
+        for j in range(n_blocks):
+            x0 = (i - half) * (bw + street) + street / 2
+            y0 = (j - half) * (bh + street) + street / 2
+            for ya, yb in ((y0, y0 + depth), (y0 + bh - depth, y0 + bh)):
+                n = int(rng.integers(3, 5))  # frontages of 10 m or more
+                xs = x0 + np.concatenate([[0.0], np.cumsum(10.0 + rng.dirichlet(np.full(n, 3.0)) * (bw - 10.0 * n))])
+                for a, b in zip(xs[:-1], xs[1:]):
+                    add(a, ya, b, yb)
+            for xa, xb in ((x0, x0 + depth), (x0 + bw - depth, x0 + bw)):
+                ym = float(rng.uniform(y0 + depth + 10, y0 + bh - depth - 10))
+                add(xa, y0 + depth, xb, ym)
+                add(xa, ym, xb, y0 + bh - depth)
+    return {"type": "FeatureCollection", "features": feats}

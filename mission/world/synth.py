@@ -1102,6 +1102,26 @@ def footprints_bundle(footprints: Path, out: Path, n_changes: int = 6, seed: int
                        None if quiet else _progress(), origin=origin)
 
 
+def blocks_bundle(out: Path, n_blocks: int = 3, n_changes: int = 5, seed: int = 0, *, texture_px: int = 1024,
+                  quiet: bool = False) -> Path:
+    """A scene bundle of perimeter blocks whose buildings share walls
+    (``footprints.perimeter_blocks``), built as ``footprints_bundle`` builds one from real
+    footprints; the footprints are kept beside it as ``footprints.geojson``."""
+    import json
+    import tempfile
+
+    from mission.world.footprints import perimeter_blocks
+
+    rng = np.random.default_rng(seed)
+    fc = perimeter_blocks(n_blocks, rng)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / f"blocks-{n_blocks}x{n_blocks}.geojson"
+        src.write_text(json.dumps(fc))
+        root = footprints_bundle(src, out, n_changes, seed, texture_px=texture_px, quiet=quiet)
+        (Path(root) / "footprints.geojson").write_text(src.read_text())
+    return root
+
+
 DEMO_SEED = 3
 DEMO_VERSION = "1"  # bump when the generator changes, so cached demo bundles are rebuilt
 DEMO_DIR = Path(__file__).resolve().parents[2] / "out" / "scenes" / "demo"
