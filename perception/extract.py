@@ -31,6 +31,9 @@ Revisit replaces DUSt3R with the known geometry:
    or removed building is the whole building (the bundle contract's ground truth of a
    modified building: the union of old and new). A building is the union of the source
    objects that are its parts (``building_units``: a roof and its walls exported apart).
+   A cluster completed with two or more buildings is one change per building
+   (``_building_parts``, ``perception.split_by_building``: neighbours that share a wall);
+   ``area_building_changes`` applies the same cut to a whole tracked area at the end.
    Clusters with fewer than ``min_cluster_points`` points or a hull volume under
    ``min_change_volume_m3`` dropped.
 
