@@ -66,7 +66,7 @@ class Target:
     confirmation: dict | None = None
     """the flight's votes on its evidence (``perception.confirm.Confirmation.as_dict``), once checked"""
     split_of: int | None = None
-    """the tracked area this one was split from, one change per T1 building (``split_by_building``)"""
+    """the tracked area this one was split from, one change per T1 building (``perception.split_by_building``)"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -203,7 +203,7 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     the end of a flight; mid-flight writes leave it out)."""
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
     if perception is not None and hasattr(perception, "building_changes"):
-        targets = split_by_building(targets, perception.building_changes, tracker)
+        targets = split_areas_by_building(targets, perception.building_changes, tracker)
     tracker.checked = targets
     confirm = None
     if perception is not None and getattr(config, "flight_confirmation", False):
@@ -215,7 +215,7 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
                          occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
 
 
-def split_by_building(targets: list[Target], parts_of, tracker: "TargetTracker") -> list[Target]:
+def split_areas_by_building(targets: list[Target], parts_of, tracker: "TargetTracker") -> list[Target]:
     """The areas with each one involving two or more T1 buildings replaced by one per
     building (``parts_of``: a core -> ``ChangeCluster`` list or None, e.g.
     ``ChangePerception.building_changes``; ``extract.area_building_changes``). The part with

@@ -298,7 +298,7 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
 
     from perception.config import DetectionParams
     from perception.extract import BuildingObjects, GroundModel, area_building_changes
-    from perception.track import confirmation_log, split_by_building
+    from perception.track import confirmation_log, split_areas_by_building
 
     t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (20.0, 0.0, 20.0, 20.0, 15.0), (-60.0, 60.0, 10.0, 10.0, 9.0)])
     ground, buildings, params = GroundModel(t1), BuildingObjects(t1), DetectionParams()
@@ -319,7 +319,7 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
     tr.update([ChangeCluster(core, "mixed", evidence={"points": len(core)})], OVER)
     tr.update([ChangeCluster(core + 0.1, "mixed", evidence={"points": len(core)})], OVER)
     (t,) = tr.queue + ([tr.current] if tr.current else [])
-    out = split_by_building([t], lambda c: area_building_changes(c, ground, buildings, params), tr)
+    out = split_areas_by_building([t], lambda c: area_building_changes(c, ground, buildings, params), tr)
     assert len(out) == 2 and {o.split_of for o in out} == {t.id}
     assert t.id in {o.id for o in out} and len({o.id for o in out}) == 2
     assert hull_iou(out[0].points, out[1].points) < 0.05  # two volumes side by side
@@ -328,5 +328,5 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
         o.confirmation = {"kept": True}
     assert [r["split_of"] for r in confirmation_log(tr)] == [t.id, t.id]
     # an area of one building stays as it was (the same object)
-    (same,) = split_by_building([t], lambda c: None, tr)
+    (same,) = split_areas_by_building([t], lambda c: None, tr)
     assert same is t
