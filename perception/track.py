@@ -219,8 +219,9 @@ def split_areas_by_building(targets: list[Target], parts_of, tracker: "TargetTra
     """The areas with each one involving two or more T1 buildings replaced by one per
     building (``parts_of``: a core -> ``ChangeCluster`` list or None, e.g.
     ``ChangePerception.building_changes``; ``extract.area_building_changes``). The part with
-    the most evidence keeps the area's id; the others get new ids from ``tracker``. Order
-    kept, parts in place of their area."""
+    the most evidence keeps the area's id; the others get ids from ``tracker``, the same
+    ones each time the area is cut again (``TargetTracker.split_ids``). Order kept, parts
+    in place of their area."""
     out = []
     for t in targets:
         parts = parts_of(t.core if len(t.core) else t.points)
@@ -228,7 +229,7 @@ def split_areas_by_building(targets: list[Target], parts_of, tracker: "TargetTra
             out.append(t)
             continue
         parts = sorted(parts, key=lambda c: -_support(c))
-        ids = [t.id] + [tracker.new_id() for _ in parts[1:]]
+        ids = [t.id] + tracker.split_ids(t.id, len(parts) - 1)
         for tid, c in zip(ids, parts):
             pts = _thin(c.points)
             V, F, vol = convex_hull(pts)
@@ -355,13 +356,19 @@ class TargetTracker:
         self._done: list[Target] = []
         self._next_id = 1
         self._last_position = np.zeros(3)
+        self._split_ids: dict[int, list[int]] = {}
         self.checked: list[Target] | None = None
         """the areas ``reported_targets`` last checked (with any split by building)"""
 
-    def new_id(self) -> int:
-        """A fresh area id."""
-        tid, self._next_id = self._next_id, self._next_id + 1
-        return tid
+    def split_ids(self, area: int, n: int) -> list[int]:
+        """``n`` ids for the parts cut from ``area`` beside the one that keeps its id: fresh
+        ones the first time, the same ones when the area is cut again (the result is
+        written more than once)."""
+        ids = self._split_ids.setdefault(int(area), [])
+        while len(ids) < n:
+            ids.append(self._next_id)
+            self._next_id += 1
+        return ids[:n]
 
     @property
     def current(self) -> Target | None:

@@ -327,6 +327,8 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
     for o in out:
         o.confirmation = {"kept": True}
     assert [r["split_of"] for r in confirmation_log(tr)] == [t.id, t.id]
+    again = split_areas_by_building([t], lambda c: area_building_changes(c, ground, buildings, params), tr)
+    assert [o.id for o in again] == [o.id for o in out]  # written twice, numbered once
     # an area of one building stays as it was (the same object)
     (same,) = split_areas_by_building([t], lambda c: None, tr)
     assert same is t
