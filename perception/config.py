@@ -101,8 +101,9 @@ class DetectionParams:
     """a change cluster touching a T1 building takes in the whole building"""
     split_by_building: bool = True
     """a cluster completed with two or more T1 buildings becomes one change per building
-    (``extract.split_by_building``): neighbours that share a wall -- a removed building
-    beside an extended one in a perimeter block -- are one DBSCAN cluster, while the
+    (``extract._building_parts`` per frame, ``extract.area_building_changes`` per tracked
+    area at the end): neighbours that share a wall -- a removed building beside an
+    extended one in a perimeter block -- are one cluster or one tracked area, while the
     ground truth is one volume per changed building"""
     voxel_m: float = 1.0
     vegetation_evidence: bool = False

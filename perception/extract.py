@@ -342,21 +342,25 @@ class BuildingObjects:
     def points_of(self, group: int) -> np.ndarray:
         return self.points[self.group == group]
 
+    def _plan_tree(self):
+        """The buildings' points in plan (x, y), a KD-tree built once."""
+        from scipy.spatial import cKDTree
+
+        if getattr(self, "_xy_tree", None) is None:
+            self._xy_tree = cKDTree(self.points[:, :2])
+        return self._xy_tree
+
     def new_structure(self, points: np.ndarray, ground: GroundModel, threshold_m: float, over_m: float = 1.0) -> np.ndarray:
         """``(N,) bool``: ``points`` standing where T1 has nothing -- off every building's
         plan (within ``over_m``) and ``threshold_m`` over the terrain, or over a building
         and ``threshold_m`` over its top."""
-        from scipy.spatial import cKDTree
-
         points = np.asarray(points, np.float64)
         if self.tree is None or not len(points):
             return np.zeros(len(points), bool)
-        if getattr(self, "_xy_tree", None) is None:
-            self._xy_tree = cKDTree(self.points[:, :2])
         if getattr(self, "_tops", None) is None:
             self._tops = np.full(int(self.group.max()) + 1, -np.inf)
             np.maximum.at(self._tops, self.group, self.points[:, 2])
-        d, idx = self._xy_tree.query(points[:, :2], k=1, distance_upper_bound=over_m)
+        d, idx = self._plan_tree().query(points[:, :2], k=1, distance_upper_bound=over_m)
         over = np.isfinite(d)
         top = np.where(over, self._tops[self.group[np.minimum(idx, len(self.group) - 1)]], -np.inf)
         return np.where(over, points[:, 2] > top + threshold_m,
@@ -365,13 +369,9 @@ class BuildingObjects:
     def over_others(self, points: np.ndarray, allowed: list[int], radius_m: float = 1.5) -> np.ndarray:
         """``(N,) bool``: points whose plan position is within ``radius_m`` of a building
         not in ``allowed`` (over its roof or against its walls)."""
-        from scipy.spatial import cKDTree
-
         if self.tree is None or not len(points):
             return np.zeros(len(points), bool)
-        if getattr(self, "_xy_tree", None) is None:
-            self._xy_tree = cKDTree(self.points[:, :2])
-        d, idx = self._xy_tree.query(np.asarray(points)[:, :2], k=1, distance_upper_bound=radius_m)
+        d, idx = self._plan_tree().query(np.asarray(points)[:, :2], k=1, distance_upper_bound=radius_m)
         hit = np.isfinite(d)
         out = np.zeros(len(points), bool)
         out[hit] = ~np.isin(self.group[idx[hit]], np.asarray(allowed, np.int64))
