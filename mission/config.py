@@ -82,6 +82,8 @@ class PerceptionConfig(StrictModel):
     min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
     cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")
+    drop_strays: bool = Field(True, description="a change's points left alone (DBSCAN noise at cluster_eps_m) once "
+                              "its roof extent is added are not part of its hull")
     min_change_width_m: float = Field(4.0, ge=0, description="reported change areas narrower than this in plan "
                                                              "(facade slivers) are dropped (0: off)")
     refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "

@@ -92,6 +92,10 @@ class DetectionParams:
     min_cluster_points: int = 30
     min_change_volume_m3: float = 150.0
     merge_distance_m: float = 2.0
+    drop_strays: bool = True
+    """a change's points that step 3's DBSCAN (``cluster_eps_m``, 4 points) leaves as noise
+    once its roof extent is added and its uncovered ground dropped are not part of its
+    hull (``extract._change_cluster``)"""
     cluster_silhouettes: bool = False
     """the fused diff mask also holds the image silhouettes of the extracted 3D clusters,
     less the pixels the dense check verified (bench_perception, seeds 7 / 11, before the

@@ -21,7 +21,8 @@ Revisit replaces DUSt3R with the known geometry:
    stacked in plan view are merged. A cluster with new structure takes the masks' extent
    at its roof height (``roof_plane_points``, checked by the same consistency): sparse
    T2 points fix a roof's height but cover part of a weakly textured roof, the masks
-   cover all of it. Uncovered ground at ground level is dropped (no volume). Each cluster
+   cover all of it. Uncovered ground at ground level is dropped (no volume); the same
+   DBSCAN over what is left drops the points it leaves alone (``drop_strays``). Each cluster
    is filled down to the ground (a T1 terrain height model): a raised building's volume
    is the whole building, a removed one reaches down to the uncovered ground.
 4. A cluster is completed with a T1 building it involves (``BuildingObjects.touching``:
@@ -786,6 +787,13 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
     if len(Q) < params.min_cluster_points:
         return None
     full, Q, Qs = _filled(Q, Qs, ground, params)
+    if params.drop_strays and len(Q) >= 4:
+        # step 3's DBSCAN once more over what the hull is built from: the roof extent's
+        # points joined the cluster after it, and dropping uncovered ground at ground level
+        # can leave evidence beside it alone; a lone point moves a convex hull by metres
+        kept = _dbscan(Q, params.cluster_eps_m, 4) >= 0
+        if not kept.all() and kept.sum() >= params.min_cluster_points:
+            full, Q, Qs = _filled(Q[kept], Qs[kept], ground, params)
     above = Q[:, 2] - ground.height(Q)
     t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
     t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out

@@ -337,3 +337,19 @@ def test_neighbours_sharing_a_wall_are_one_change_each(split):
     wings = [c for c in clusters if c.evidence["t2_added"] > 100]
     assert len(wings) == 1 and over(wings[0], 21, 29)  # the wing with its building B
     assert wings[0].points[:, 1].min() < -20 and wings[0].points[:, 0].max() > 29
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_a_lone_roof_extent_point_does_not_move_the_hull(drop):
+    # a new 20 x 20 x 15 m building, and a 0.8 m speck at its roof height 7 m off its east
+    # wall that every view masks (a mask artefact): its roof-plane points are a few, alone
+    t1 = box_mesh([])
+    speck = box_corners(18.0, 0.0, 0.8, 0.8, 15.0)[1::2]
+    views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15), speck), t2_changed=_roof_grid(-9, 9, -9, 9, 15.0))
+    params = DetectionParams(min_cluster_points=10, roof_foot_check=False, drop_strays=drop)
+    (c,) = extract_changes(views, GroundModel(t1), params)
+    assert c.kind == "added" and c.points[:, 0].min() < -8 and c.points[:, 1].max() > 8
+    if drop:
+        assert c.points[:, 0].max() < 12.0
+    else:  # the behaviour before: the hull reached out to the speck
+        assert c.points[:, 0].max() > 16.0
