@@ -84,6 +84,8 @@ class PerceptionConfig(StrictModel):
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")
     drop_strays: bool = Field(True, description="a change's points left alone (DBSCAN noise at cluster_eps_m) once "
                               "its roof extent is added are not part of its hull")
+    union_excavations: bool = Field(True, description="an excavation (ground dug out, nothing above it) grows by the "
+                                    "union of its clusters whatever their IoU, an explored one too (not in the paper)")
     min_change_width_m: float = Field(4.0, ge=0, description="reported change areas narrower than this in plan "
                                                              "(facade slivers) are dropped (0: off)")
     refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "

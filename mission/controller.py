@@ -97,12 +97,13 @@ def _target_to_dict(t, max_points: int = 1500) -> dict:
             "history": list(t.history)[-20:], "points": np.round(pts, 3).tolist(),
             "hull_vertices": np.round(np.asarray(t.hull_vertices, float), 4).tolist(),
             "hull_faces": np.asarray(t.hull_faces, int).tolist(), "support": int(t.support),
-            "seen_from": np.round(np.asarray(t.seen_from, float).reshape(-1, 3), 2).tolist()}
+            "seen_from": np.round(np.asarray(t.seen_from, float).reshape(-1, 3), 2).tolist(),
+            "excavation": bool(t.excavation)}
 
 
 def tracker_to_dict(tracker) -> dict:
     """A ``perception.track.TargetTracker`` as JSON (points thinned for the log)."""
-    return {"phi": tracker.phi, "gap_m": tracker.gap_m, "next_id": int(tracker._next_id),
+    return {"phi": tracker.phi, "gap_m": tracker.gap_m, "union_excavations": tracker.union_excavations, "next_id": int(tracker._next_id),
             "last_position": np.asarray(tracker._last_position, float).tolist(),
             "current": None if tracker.current is None else _target_to_dict(tracker.current),
             "queue": [_target_to_dict(t) for t in tracker.queue], "done": [_target_to_dict(t) for t in tracker.done]}
@@ -117,9 +118,9 @@ def tracker_from_dict(d: dict):
         return Target(np.asarray(r["points"], float).reshape(-1, 3), np.asarray(r["hull_vertices"], float).reshape(-1, 3),
                       np.asarray(r["hull_faces"], np.int64).reshape(-1, 3), r["kind"], int(r["id"]), float(r["volume"]),
                       int(r["updates"]), list(r["history"]), int(r.get("support", 0)),
-                      np.asarray(r.get("seen_from", []), float).reshape(-1, 3))
+                      np.asarray(r.get("seen_from", []), float).reshape(-1, 3), excavation=bool(r.get("excavation", False)))
 
-    tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"])
+    tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"], union_excavations=bool(d.get("union_excavations", True)))
     tr._next_id = int(d["next_id"])
     tr._last_position = np.asarray(d["last_position"], float)
     tr._current = mk(d["current"])
@@ -600,7 +601,7 @@ class MissionController:
         else:
             self.planner = OnlinePlanner(self.prior, self.bundle.t1.raycasting_scene(), cfg.planning, cfg.camera, cfg.rig,
                                          self._planner_options(), start=self.home)
-            self.tracker = TargetTracker(phi=cfg.planning.phi)
+            self.tracker = TargetTracker(phi=cfg.planning.phi, union_excavations=cfg.perception.union_excavations)
             self.record("plan", prior_views=int(len(self.prior.views)), stops=int(self.prior.stop_positions.shape[0]),
                         seconds=round(prior_time, 3), length_m=round(float(self.prior.length), 2))
             nxt = await self._core(self._next_view)

@@ -795,10 +795,22 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
         if not kept.all() and kept.sum() >= params.min_cluster_points:
             full, Q, Qs = _filled(Q[kept], Qs[kept], ground, params)
     above = Q[:, 2] - ground.height(Q)
-    t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
-    t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
-    t2_added = int((Qs == 1).sum())
     completed = list(completed or [])
+    dug = (Qs == 2) & (above < -params.range_threshold_m)
+    excavation = bool(dug.any() and not (Qs == 1).any() and not completed
+                      and not ((Qs == 0) & (above > params.range_threshold_m)).any())
+    if excavation and dug.sum() >= 8:
+        # a pit's floor from its dug points, robustly: triangulated points deeper than the
+        # upper Tukey fence of their depths are noise, and the deepest sets the hull's bottom
+        q1, q3 = np.percentile(-above[dug], [25, 75])
+        deep = dug & (-above > q3 + 1.5 * (q3 - q1))
+        if deep.any():
+            full, Q, Qs = _filled(Q[~deep], Qs[~deep], ground, params)
+            above = Q[:, 2] - ground.height(Q)
+    t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
+    dug_out = int(((Qs == 2) & (above < -params.range_threshold_m)).sum())
+    t1_raised += dug_out
+    t2_added = int((Qs == 1).sum())
     if completed:
         full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
     vol = hull_volume(full)
@@ -811,7 +823,9 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
     else:
         kind = "mixed"
     evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
-                "points": int(len(Q)), "completed": completed}
+                "points": int(len(Q)), "completed": completed,
+                # an excavation: ground dug out, no old structure above the ground, nothing new
+                "excavation": excavation}
     return ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy())
 
 

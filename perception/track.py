@@ -21,6 +21,12 @@ Revisit therefore first *associates*, then applies the paper's rule:
   an area already explored (``done``) may replace that area's hull by a larger one that
   overlaps it (IoU >= phi) or contains most of it (later, better placed views see more of
   it) but does not re-open it, so the drone does not return to it.
+- Excavations (not in the paper; ``union_excavations``): when both the area and the
+  cluster are excavations (``ChangeCluster.evidence['excavation']``: ground dug out, no old
+  structure above the ground, nothing new), the union branch applies whatever the IoU, to
+  an explored area too. A pit's clusters each reach part of its rim (its sloping sides are
+  shallower than the range threshold, its floor has few features), and a pit casts no
+  facade strip, so their union is its extent, where the freshest one alone cut its corners.
 - Confirmation (not in the paper): a new area enters the queue as *tentative* and is
   confirmed once ``min_updates`` frames have seen it (the extraction over the latest 8
   views drops a one-frame artefact on the next frame); a tentative area not seen again
@@ -67,6 +73,9 @@ class Target:
     """the flight's votes on its evidence (``perception.confirm.Confirmation.as_dict``), once checked"""
     split_of: int | None = None
     """the tracked area this one was split from, one change per T1 building (``perception.split_by_building``)"""
+    excavation: bool = False
+    """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): grown
+    by union, never replaced (``TargetTracker`` ``union_excavations``)"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -338,7 +347,7 @@ class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
     def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
-                 stronger: float = 1.25, refine_off_nadir_deg: float = 40.0):
+                 stronger: float = 1.25, refine_off_nadir_deg: float = 40.0, union_excavations: bool = True):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
@@ -346,6 +355,7 @@ class TargetTracker:
         self.phi = float(phi)
         self.stronger = float(stronger)
         self.refine_off_nadir_deg = float(refine_off_nadir_deg)
+        self.union_excavations = bool(union_excavations)
         self.gap_m = float(gap_m)
         self.min_updates = int(min_updates)
         self.tentative_frames = int(tentative_frames)
@@ -388,14 +398,26 @@ class TargetTracker:
         return list(self._done)
 
     def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0,
-              seen_from: np.ndarray | None = None, core: np.ndarray | None = None) -> Target:
+              seen_from: np.ndarray | None = None, core: np.ndarray | None = None, excavation: bool = False) -> Target:
         pts = _thin(np.asarray(points, float))
         V, F, vol = convex_hull(pts)
         if tid is None:
             tid, self._next_id = self._next_id, self._next_id + 1
         core = pts if core is None else _thin(np.asarray(core, float).reshape(-1, 3), max_points=20_000)
         return Target(pts, V, F, kind, tid, vol, support=int(support),
-                      seen_from=np.zeros((0, 3)) if seen_from is None else seen_from, core=core)
+                      seen_from=np.zeros((0, 3)) if seen_from is None else seen_from, core=core,
+                      excavation=bool(excavation))
+
+    def _pit_union(self, t: Target, c: ChangeCluster) -> bool:
+        """Both an excavation (``union_excavations``): the union branch whatever the IoU."""
+        return self.union_excavations and t.excavation and bool(c.evidence.get("excavation"))
+
+    def _union(self, t: Target, c: ChangeCluster, note: str) -> Target:
+        new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
+                         max(t.support, _support(c)), _cameras(t.seen_from, c.cameras),
+                         np.concatenate([t.core, c.evidence_points]), excavation=self._pit_union(t, c))
+        new.history = t.history + [note]
+        return new
 
     def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
         iou = hull_iou(t.points, pts)
@@ -403,11 +425,8 @@ class TargetTracker:
 
     def _apply_rule(self, t: Target, c: ChangeCluster, iou: float) -> Target:
         """The paper's rule on an associated pair."""
-        if iou < self.phi:
-            new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
-                             max(t.support, _support(c)), _cameras(t.seen_from, c.cameras),
-                             np.concatenate([t.core, c.evidence_points]))
-            new.history = t.history + [f"union iou={iou:.2f}"]
+        if iou < self.phi or self._pit_union(t, c):
+            new = self._union(t, c, f"union iou={iou:.2f}" + (" excavation" if iou >= self.phi else ""))
         elif c.volume < 0.5 * t.volume and _support(c) < t.support:
             # a partial view (less than half the volume on less evidence) does not replace a
             # fuller reconstruction of the same area: the rule's 'newest is best' holds for
@@ -416,7 +435,8 @@ class TargetTracker:
             new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
                           seen_from=_cameras(t.seen_from, c.cameras))
         else:
-            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points)
+            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points,
+                             excavation=bool(c.evidence.get("excavation")))
             new.history = t.history + [f"replace iou={iou:.2f}"]
         new.updates = t.updates + 1
         return new
@@ -449,7 +469,8 @@ class TargetTracker:
                     self._seen[q.id] = self._frame
                     break
             else:
-                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras), core=c.evidence_points)
+                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras), core=c.evidence_points,
+                               excavation=bool(c.evidence.get("excavation")))
                 t.history.append("new")
                 self._queue.append(t)
                 touched.add(t.id)
@@ -474,6 +495,15 @@ class TargetTracker:
                 # the area's exploration saw it from above (measured on a demo flight: a
                 # raised building's hull grew 11 m toward views 120-200 m away)
                 return True
+            if assoc and self._pit_union(d, c):
+                # an excavation's clusters each reach part of its rim; the union of the
+                # consistent ones is its extent (a pit does not lean: no facade strip)
+                if d.id not in touched:
+                    new = self._union(d, c, f"refine union iou={iou:.2f} excavation")
+                    new.updates = d.updates + 1
+                    self._done[k] = new
+                    touched.add(d.id)
+                return True
             if assoc:
                 # only the replace branch, and only by a hull no smaller: a cluster from
                 # views passing by covers less of the area than its exploration did, and a
@@ -488,7 +518,7 @@ class TargetTracker:
                 stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
                 if d.id not in touched and (fuller or stronger):
                     new = self._make(c.points, c.kind, d.id, _support(c), _cameras(d.seen_from, c.cameras),
-                                     c.evidence_points)
+                                     c.evidence_points, excavation=bool(c.evidence.get("excavation")))
                     new.history = d.history + [f"refine iou={iou:.2f}" + ("" if fuller else " stronger")]
                     new.updates = d.updates + 1
                     self._done[k] = new

@@ -353,3 +353,23 @@ def test_a_lone_roof_extent_point_does_not_move_the_hull(drop):
         assert c.points[:, 0].max() < 12.0
     else:  # the behaviour before: the hull reached out to the speck
         assert c.points[:, 0].max() > 16.0
+
+
+def test_an_excavation_is_marked_and_its_floor_is_not_set_by_noise():
+    # T2: a 30 x 30 m pit at the origin, its floor 5 m down (triangulated on a 16 x 16 m
+    # grid) and eight mismatched features 2.5-3 m under it; the masks hold the pit
+    t1 = box_mesh([])
+    floor = _roof_grid(-8, 8, -8, 8, -5.0, step=2.0)
+    noise = np.column_stack([np.arange(8) - 4.0, np.arange(8) % 3 - 1.0, -7.5 - 0.06 * np.arange(8)])
+    views = _views(t1, _silhouette(box_corners(0.0, 0.0, 30.0, 30.0, 0.0)[::2]),
+                   t2_changed=np.concatenate([floor, noise]))
+    for rec in views:
+        rec.t2_sign = -np.ones(len(rec.t2_changed), int)
+    (c,) = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10))
+    assert c.kind == "removed" and c.evidence["excavation"]
+    assert -5.5 < c.points[:, 2].min() < -4.5 and c.points[:, 2].max() > -0.5
+    # a removed building is no excavation
+    t1b = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0)])
+    viewsb = _views(t1b, _silhouette(box_corners(0.0, 0.0, 20.0, 20.0, 15.0)))
+    (b,) = extract_changes(viewsb, GroundModel(t1b), DetectionParams(min_cluster_points=10))
+    assert b.kind == "removed" and not b.evidence["excavation"]

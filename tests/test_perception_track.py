@@ -332,3 +332,52 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
     # an area of one building stays as it was (the same object)
     (same,) = split_areas_by_building([t], lambda c: None, tr)
     assert same is t
+
+
+@pytest.mark.parametrize("union", [True, False])
+def test_an_excavation_grows_by_union_of_its_views(union):
+    """A pit's clusters each reach part of its rim: two overlapping ones (IoU >= phi), the
+    pit's north-west and south-east parts. An excavation's target is their union, while it
+    is explored and once it is done; anything else takes the paper's replace branch."""
+    tr = TargetTracker(phi=0.3, min_updates=1, union_excavations=union)
+
+    def pit(lo, hi, seed):
+        c = ChangeCluster(box_points([lo[0], lo[1], -5], [hi[0], hi[1], 0], seed=seed), "removed",
+                          evidence={"excavation": True, "points": 400})
+        c.volume = float(np.prod(np.subtract(hi, lo))) * 5
+        return c
+
+    tr.update([pit((0, 4), (26, 30), 1)], OVER)
+    t = tr.update([pit((4, 0), (30, 26), 2)], OVER)
+    assert hull_iou(box_points([0, 4, -5], [26, 30, 0]), box_points([4, 0, -5], [30, 26, 0])) >= 0.3
+    lo, hi = t.points.min(0), t.points.max(0)
+    if not union:
+        assert "replace" in t.history[-1] and lo[0] > 3.5 and hi[1] < 26.5
+        return
+    assert "union" in t.history[-1] and t.excavation
+    assert lo[0] < 0.5 and lo[1] < 0.5 and hi[0] > 29.5 and hi[1] > 29.5
+    tr.finish_current()
+    (d,) = tr.done
+    # explored: a later view of another corner still grows it, but a building cluster beside
+    # it does not (not an excavation: the replace-only rule of explored areas)
+    tr.update([pit((-3, -3), (20, 20), 3)], OVER)
+    assert tr.done[0].points[:, :2].min() < -2.5 and tr.done[0].points[:, 0].max() > 29.5
+    tr.update([ChangeCluster(box_points([31, 0, 0], [45, 20, 12], seed=5), "added")], OVER)
+    assert tr.done[0].points[:, 0].max() < 31 and tr.done[0].excavation
+
+
+def test_an_excavation_survives_the_journal_round_trip():
+    """A resumed flight (``mission.controller.tracker_from_dict``) keeps an excavation's flag
+    and the tracker's setting, so the pit keeps growing by union after a restart."""
+    import json
+
+    from mission.controller import tracker_from_dict, tracker_to_dict
+
+    tr = TargetTracker(phi=0.3, min_updates=1, union_excavations=False)
+    c = ChangeCluster(box_points([0, 0, -5], [20, 20, 0]), "removed", evidence={"excavation": True, "points": 400})
+    c.volume = 2000.0
+    tr.update([c], OVER)
+    back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
+    (t,) = back.queue + ([back.current] if back.current else [])
+    assert t.excavation and back.union_excavations is False
+    assert tracker_from_dict(tracker_to_dict(TargetTracker())).union_excavations is True
