@@ -123,6 +123,9 @@ class DetectionParams:
     """a cluster with new structure takes the masks' extent at its roof height
     (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
     roof_reach_m: float = 12.0
+    merge_roofs: bool = True
+    """groups with a roof extent that overlap in plan by half the smaller box are one
+    change (``extract._merged_roofs``)"""
     roof_mask_support: float = 0.8
     """a roof-plane point is kept when at least this fraction of the recent views that see
     it mask it (the change voxels need 0.6): a facade's mask pixels back-project onto the

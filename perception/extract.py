@@ -717,12 +717,13 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
     if not groups:
         return []
     cameras = np.array([rec.pose.position for rec in views], dtype=np.float64).reshape(-1, 3)
-    clusters = []
+    prepared = []
     for members in _merge_groups(groups, params.merge_distance_m):
         Q = np.concatenate([groups[i] for i in members])
         Qs = np.concatenate([gsrc[i] for i in members])
         new = Q[Qs == 1]  # triangulated new structure
         free_roof = np.zeros((0, 3))  # the new roof's extent where no T1 building stands
+        roofed = False  # took a roof extent from the masks
         if len(Q) < params.min_cluster_points and len(new) < min_roof:
             continue
         if params.roof_extent and len(new) >= params.min_roof_points:
@@ -747,8 +748,14 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                 if len(R):
                     Q = np.concatenate([Q, R])
                     Qs = np.concatenate([Qs, np.ones(len(R), np.int8)])
+                    roofed = True
         if len(Q) < params.min_cluster_points:
             continue
+        prepared.append((Q, Qs, new, free_roof, roofed))
+    if params.merge_roofs:
+        prepared = _merged_roofs(prepared)
+    clusters = []
+    for Q, Qs, new, free_roof, _ in prepared:
         completed: list[int] | None = None
         if buildings is not None and params.complete_buildings:
             completed = buildings.touching(_filled(Q, Qs, ground, params)[0], new_structure=new,
@@ -761,6 +768,41 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             if c is not None:
                 clusters.append(c)
     return clusters
+
+
+def _merged_roofs(prepared: list[tuple], overlap: float = 0.5) -> list[tuple]:
+    """Step 3's groups that took a roof extent (``roof_plane_points``), merged where their
+    extended points overlap in plan by ``overlap`` of the smaller bounding box
+    (``_plan_overlap``): one new roof whose triangulated points fell into several DBSCAN
+    groups (two roof levels, a weakly textured middle) reaches out to the same masked extent
+    from each, and the tracker would take those overlapping halves one after the other
+    (measured on a 300 m scene's added building: three clusters per frame, pairwise hull
+    IoU 0.43-0.65, each about half the building). Entries: ``(Q, Qs, new, free_roof, roofed)``."""
+    roofed = [k for k, e in enumerate(prepared) if e[4]]
+    if len(roofed) < 2:
+        return prepared
+    boxes = {k: (prepared[k][0][:, :2].min(0), prepared[k][0][:, :2].max(0)) for k in roofed}
+    parent = {k: k for k in roofed}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, a in enumerate(roofed):
+        for b in roofed[i + 1:]:
+            if _plan_overlap(*boxes[a], *boxes[b]) >= overlap:
+                parent[find(a)] = find(b)
+    sets: dict[int, list[int]] = {}
+    for k in roofed:
+        sets.setdefault(find(k), []).append(k)
+    out = []  # in the order of the groups, a merged set where its first member was
+    for k, e in enumerate(prepared):
+        ks = sets.get(find(k), [k]) if e[4] else [k]
+        if ks[0] == k:
+            out.append(e if len(ks) == 1 else tuple(np.concatenate([prepared[m][j] for m in ks]) for j in range(4)) + (True,))
+    return out
 
 
 def _filled(Q: np.ndarray, Qs: np.ndarray, ground: GroundModel, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -64,6 +64,25 @@ def test_new_roof_takes_its_extent_from_the_masks():
     assert 0.8 * 6000 < with_extent[0].volume < 1.3 * 6000
 
 
+@pytest.mark.parametrize("merge", [True, False])
+def test_a_new_roof_triangulated_in_two_patches_is_one_change(merge):
+    """Two patches of triangulated roof points 6 m apart (two DBSCAN groups) each take the
+    masks' extent, the whole roof: one change, not two overlapping halves for the tracker
+    to take one after the other."""
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 15)
+    patches = np.concatenate([_roof_grid(-9, -3, -9, 9, 15.0), _roof_grid(3, 9, -9, 9, 15.0)])
+    views = _views(t1, _silhouette(new), t2_changed=patches)
+    out = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10, merge_roofs=merge))
+    if not merge:
+        assert len(out) == 2  # each patch with the whole roof
+        return
+    assert len(out) == 1 and out[0].kind == "added"
+    lo, hi = out[0].points.min(0), out[0].points.max(0)
+    assert lo[0] < -8 and hi[0] > 8 and lo[1] < -8 and hi[1] > 8 and hi[0] < 12 and lo[0] > -12
+    assert out[0].evidence["t2_added"] >= len(patches)
+
+
 def test_roof_plane_skips_pixels_where_t1_is_at_that_height():
     t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0)])  # an existing roof at 15 m
     views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15)))
