@@ -21,7 +21,8 @@ Revisit replaces DUSt3R with the known geometry:
    stacked in plan view are merged. A cluster with new structure takes the masks' extent
    at its roof height (``roof_plane_points``, checked by the same consistency): sparse
    T2 points fix a roof's height but cover part of a weakly textured roof, the masks
-   cover all of it. Uncovered ground at ground level is dropped (no volume); the same
+   cover all of it; clusters whose roof extents overlap in plan by half are one roof
+   (``merge_roofs``). Uncovered ground at ground level is dropped (no volume); the same
    DBSCAN over what is left drops the points it leaves alone (``drop_strays``). Each cluster
    is filled down to the ground (a T1 terrain height model): a raised building's volume
    is the whole building, a removed one reaches down to the uncovered ground.
@@ -507,12 +508,9 @@ def building_units(points: np.ndarray, group: np.ndarray, slack_m: float = 1.0, 
     return rank[unit].astype(np.int64)
 
 
-def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.5) -> list[list[int]]:
-    """Union-find over clusters whose closest points are within ``distance`` or whose
-    plan-view bounding boxes overlap by ``overlap`` of the smaller one."""
-    from scipy.spatial import cKDTree
-
-    n = len(groups)
+def _linked_sets(n: int, linked) -> list[list[int]]:
+    """The connected sets (each in ascending order, ordered by their first member) of
+    ``0..n-1`` under ``linked(i, j)`` (asked for i < j; union-find)."""
     parent = list(range(n))
 
     def find(a):
@@ -521,25 +519,36 @@ def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.
             a = parent[a]
         return a
 
-    trees = [cKDTree(g) for g in groups]
     for i in range(n):
         for j in range(i + 1, n):
-            lo_i, hi_i = groups[i].min(0), groups[i].max(0)
-            lo_j, hi_j = groups[j].min(0), groups[j].max(0)
-            # stacked parts of one change (a raised building: old roof below, new top
-            # above) overlap in plan view even when far apart in height
-            if _plan_overlap(lo_i, hi_i, lo_j, hi_j) >= overlap:
-                parent[find(i)] = find(j)
-                continue
-            if np.any(lo_i - hi_j > distance) or np.any(lo_j - hi_i > distance):
-                continue
-            d, _ = trees[j].query(groups[i], k=1, distance_upper_bound=distance)
-            if np.isfinite(d).any():
+            if find(i) != find(j) and linked(i, j):
                 parent[find(i)] = find(j)
     out: dict[int, list[int]] = {}
     for i in range(n):
         out.setdefault(find(i), []).append(i)
-    return list(out.values())
+    return sorted(out.values(), key=lambda s: s[0])
+
+
+def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.5) -> list[list[int]]:
+    """Union-find over clusters whose closest points are within ``distance`` or whose
+    plan-view bounding boxes overlap by ``overlap`` of the smaller one."""
+    from scipy.spatial import cKDTree
+
+    trees = [cKDTree(g) for g in groups]
+    boxes = [(g.min(0), g.max(0)) for g in groups]
+
+    def linked(i: int, j: int) -> bool:
+        (lo_i, hi_i), (lo_j, hi_j) = boxes[i], boxes[j]
+        # stacked parts of one change (a raised building: old roof below, new top
+        # above) overlap in plan view even when far apart in height
+        if _plan_overlap(lo_i, hi_i, lo_j, hi_j) >= overlap:
+            return True
+        if np.any(lo_i - hi_j > distance) or np.any(lo_j - hi_i > distance):
+            return False
+        d, _ = trees[j].query(groups[i], k=1, distance_upper_bound=distance)
+        return bool(np.isfinite(d).any())
+
+    return _linked_sets(len(groups), linked)
 
 
 def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarray, reach_m: float,
@@ -778,31 +787,12 @@ def _merged_roofs(prepared: list[tuple], overlap: float = 0.5) -> list[tuple]:
     from each, and the tracker would take those overlapping halves one after the other
     (measured on a 300 m scene's added building: three clusters per frame, pairwise hull
     IoU 0.43-0.65, each about half the building). Entries: ``(Q, Qs, new, free_roof, roofed)``."""
-    roofed = [k for k, e in enumerate(prepared) if e[4]]
-    if len(roofed) < 2:
-        return prepared
-    boxes = {k: (prepared[k][0][:, :2].min(0), prepared[k][0][:, :2].max(0)) for k in roofed}
-    parent = {k: k for k in roofed}
-
-    def find(a):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for i, a in enumerate(roofed):
-        for b in roofed[i + 1:]:
-            if _plan_overlap(*boxes[a], *boxes[b]) >= overlap:
-                parent[find(a)] = find(b)
-    sets: dict[int, list[int]] = {}
-    for k in roofed:
-        sets.setdefault(find(k), []).append(k)
-    out = []  # in the order of the groups, a merged set where its first member was
-    for k, e in enumerate(prepared):
-        ks = sets.get(find(k), [k]) if e[4] else [k]
-        if ks[0] == k:
-            out.append(e if len(ks) == 1 else tuple(np.concatenate([prepared[m][j] for m in ks]) for j in range(4)) + (True,))
-    return out
+    boxes = [(e[0][:, :2].min(0), e[0][:, :2].max(0)) for e in prepared]
+    sets = _linked_sets(len(prepared), lambda i, j: bool(prepared[i][4] and prepared[j][4])
+                        and _plan_overlap(*boxes[i], *boxes[j]) >= overlap)
+    # in the order of the groups, a merged set where its first member was
+    return [prepared[ks[0]] if len(ks) == 1 else tuple(np.concatenate([prepared[m][j] for m in ks]) for j in range(4))
+            + (True,) for ks in sets]
 
 
 def _filled(Q: np.ndarray, Qs: np.ndarray, ground: GroundModel, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -74,8 +74,8 @@ class Target:
     split_of: int | None = None
     """the tracked area this one was split from, one change per T1 building (``perception.split_by_building``)"""
     excavation: bool = False
-    """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): grown
-    by union, never replaced (``TargetTracker`` ``union_excavations``)"""
+    """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
+    one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
 
     @property
     def centroid(self) -> np.ndarray:
