@@ -103,7 +103,8 @@ def _target_to_dict(t, max_points: int = 1500) -> dict:
 
 def tracker_to_dict(tracker) -> dict:
     """A ``perception.track.TargetTracker`` as JSON (points thinned for the log)."""
-    return {"phi": tracker.phi, "gap_m": tracker.gap_m, "union_excavations": tracker.union_excavations, "next_id": int(tracker._next_id),
+    return {"phi": tracker.phi, "gap_m": tracker.gap_m, "union_excavations": tracker.union_excavations,
+            "next_id": int(tracker._next_id),
             "last_position": np.asarray(tracker._last_position, float).tolist(),
             "current": None if tracker.current is None else _target_to_dict(tracker.current),
             "queue": [_target_to_dict(t) for t in tracker.queue], "done": [_target_to_dict(t) for t in tracker.done]}

@@ -840,8 +840,7 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
             full, Q, Qs = _filled(Q[~deep], Qs[~deep], ground, params)
             above = Q[:, 2] - ground.height(Q)
     t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
-    dug_out = int(((Qs == 2) & (above < -params.range_threshold_m)).sum())
-    t1_raised += dug_out
+    t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
     t2_added = int((Qs == 1).sum())
     if completed:
         full = np.concatenate([full] + [buildings.points_of(g) for g in completed])

@@ -408,6 +408,14 @@ class TargetTracker:
                       seen_from=np.zeros((0, 3)) if seen_from is None else seen_from, core=core,
                       excavation=bool(excavation))
 
+    def _from_cluster(self, c: ChangeCluster, t: Target | None = None) -> Target:
+        """A target whose hull is ``c``'s: a new one, or ``t`` replaced (its id and cameras kept)."""
+        if t is None:
+            return self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras),
+                              core=c.evidence_points, excavation=bool(c.evidence.get("excavation")))
+        return self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points,
+                          excavation=bool(c.evidence.get("excavation")))
+
     def _pit_union(self, t: Target, c: ChangeCluster) -> bool:
         """Both an excavation (``union_excavations``): the union branch whatever the IoU."""
         return self.union_excavations and t.excavation and bool(c.evidence.get("excavation"))
@@ -435,8 +443,7 @@ class TargetTracker:
             new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
                           seen_from=_cameras(t.seen_from, c.cameras))
         else:
-            new = self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points,
-                             excavation=bool(c.evidence.get("excavation")))
+            new = self._from_cluster(c, t)
             new.history = t.history + [f"replace iou={iou:.2f}"]
         new.updates = t.updates + 1
         return new
@@ -469,8 +476,7 @@ class TargetTracker:
                     self._seen[q.id] = self._frame
                     break
             else:
-                t = self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras), core=c.evidence_points,
-                               excavation=bool(c.evidence.get("excavation")))
+                t = self._from_cluster(c)
                 t.history.append("new")
                 self._queue.append(t)
                 touched.add(t.id)
@@ -517,8 +523,7 @@ class TargetTracker:
                 # later pass overhead sees it whole; measured on a demo flight: 0.16 -> 0.69)
                 stronger = iou > 0 and _support(c) >= self.stronger * max(d.support, 1)
                 if d.id not in touched and (fuller or stronger):
-                    new = self._make(c.points, c.kind, d.id, _support(c), _cameras(d.seen_from, c.cameras),
-                                     c.evidence_points, excavation=bool(c.evidence.get("excavation")))
+                    new = self._from_cluster(c, d)
                     new.history = d.history + [f"refine iou={iou:.2f}" + ("" if fuller else " stronger")]
                     new.updates = d.updates + 1
                     self._done[k] = new
