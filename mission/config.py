@@ -79,6 +79,8 @@ class PerceptionConfig(StrictModel):
     recent_views: int = Field(8, ge=2, description="Sec. 5: views used for 3D change extraction")
     detect_scale: float = Field(0.5, gt=0.05, le=1.0, description="image scale for feature detection")
     range_threshold_m: float = Field(2.5, gt=0, description="geometric cue: T1 vs T2 range difference threshold")
+    min_inliers: int = Field(30, ge=8, description="geometric cue: essential-matrix inliers (and triangulated "
+                             "points) a pair of captures needs (60 until 2026-12-21)")
     min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
     cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")
@@ -104,6 +106,9 @@ class PerceptionConfig(StrictModel):
     stereo_cue: bool = Field(False, description="dense T2-T2 stereo (semi-global matching) of each aligned pair "
                                                 "against T1 adds to the geometric mask (textureless roofs); "
                                                 "experimental, off (docs/perception.md, step 5b)")
+    roof_sweep: bool = Field(False, description="a sweep of horizontal planes over the pixels a pair finds "
+                             "inconsistent gives new, weakly textured roofs 3D points (docs/perception.md)")
+    sweep_min_ncc: float = Field(0.8, gt=0, le=1, description="roof sweep: the NCC a pixel's best plane needs")
     stereo_sigma_px: float = Field(1.5, gt=0, description="stereo cue: a change must exceed this many pixels of "
                                    "disparity in range, and range_threshold_m")
     flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "

@@ -39,7 +39,10 @@ class DetectionParams:
     """captures searched for those partners, newest first (16 until 2026-12-18: an
     exploration stop 5 m from the last one, or back at an area after a detour, then found
     its partners only further back; docs/perception.md)"""
-    min_inliers: int = 60
+    min_inliers: int = 30
+    """essential-matrix inliers (and triangulated points) a pair needs; 60 until 2026-12-21
+    (docs/perception.md, "Pairs with fewer matches"): beside tall structures and the site's
+    edge most pairs found 30-57"""
     gnss_sigma_m: float = 1.0
     """weak prior on camera centres in the scaled point-to-plane alignment"""
     attitude_sigma_deg: float = 0.5
@@ -77,6 +80,11 @@ class DetectionParams:
     stereo_sigma_px: float = 1.5
     """stereo: a change must exceed this many pixels of disparity in range (and
     range_threshold_m)"""
+    roof_sweep: bool = False
+    """new horizontal surfaces where the dense check found a pair inconsistent: a sweep of
+    horizontal planes over those pixels (``perception.geometry.roof_sweep``) gives a weakly
+    textured new roof the 3D points that feature triangulation does not"""
+    sweep_min_ncc: float = 0.8
     stereo_block: int = 5
     stereo_scale: float = 0.5
     """stereo: matched at this fraction of the detection scale (10x faster at 0.5)"""

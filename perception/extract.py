@@ -106,6 +106,10 @@ class ViewRecord:
     t2_same: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     label: np.ndarray | None = None
     judged: np.ndarray | None = None
+    t2_swept: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """new horizontal surface found by the roof sweep (``perception.geometry.roof_sweep``):
+    new structure for the roof extent and the change's kind, not for naming the T1
+    building it involves (a window correlation puts points at a facade's foot too)"""
 
 
 @dataclass
@@ -663,7 +667,7 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
              buildings: BuildingObjects | None, occluders: list[Occluder]) -> list[ChangeCluster]:
     from scipy.spatial import cKDTree
 
-    pts, src = [], []  # src: 0 = T1 surface in mask, 1 = T2 added, 2 = T2 removed (uncovered ground)
+    pts, src = [], []  # src: 0 = T1 surface in mask, 1 = T2 added, 2 = T2 removed (uncovered ground), 3 = swept roof
     flat = []  # T1 ground in masks
     for rec in views:
         if rec.mask.any():
@@ -687,6 +691,9 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         if len(rec.t2_changed):
             pts.append(rec.t2_changed)
             src.append(np.where(rec.t2_sign > 0, 1, 2).astype(np.int8))
+        if len(rec.t2_swept):
+            pts.append(rec.t2_swept)
+            src.append(np.full(len(rec.t2_swept), 3, np.int8))
     if not pts:
         return []
     P = np.concatenate(pts)
@@ -731,13 +738,15 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
         Q = np.concatenate([groups[i] for i in members])
         Qs = np.concatenate([gsrc[i] for i in members])
         new = Q[Qs == 1]  # triangulated new structure
+        new_roof = Q[(Qs == 1) | (Qs == 3)]  # and the swept roofs
+        Qs = np.where(Qs == 3, 1, Qs).astype(np.int8)  # new structure from here on
         free_roof = np.zeros((0, 3))  # the new roof's extent where no T1 building stands
         roofed = False  # took a roof extent from the masks
-        if len(Q) < params.min_cluster_points and len(new) < min_roof:
+        if len(Q) < params.min_cluster_points and len(new_roof) < min_roof:
             continue
-        if params.roof_extent and len(new) >= params.min_roof_points:
+        if params.roof_extent and len(new_roof) >= params.min_roof_points:
             # the extent of a new roof from the masks, at its height (robust top)
-            top = new[new[:, 2] >= np.percentile(new[:, 2], 75)]
+            top = new_roof[new_roof[:, 2] >= np.percentile(new_roof[:, 2], 75)]
             R = roof_plane_points(views, float(np.median(top[:, 2])), top[:, :2], params.roof_reach_m, stride,
                                   params.range_threshold_m)
             if len(R):

@@ -320,6 +320,56 @@ def _box(img: np.ndarray, k: int) -> np.ndarray:
     return cv2.boxFilter(img, cv2.CV_32F, (k, k), borderType=cv2.BORDER_REFLECT)
 
 
+class _Warp:
+    """Capture ``j``'s pixels (or those of the window ``roi = (y0, y1, x0, x1)`` of it) warped
+    into capture ``i`` at given z-depths, and the windowed NCC of the two there.
+
+    A pixel of j at z-depth d lands at ``xc = A + d * B`` in camera i (one affine map per
+    pixel: a sweep re-projects without back-projecting again). ``project(d)`` gives the
+    depth in i, the pixel coordinates in i (-10 outside image i) and whether it is inside;
+    ``ncc_at(mx, my)`` the NCC (``window`` px) of j against i resampled there, and i's
+    local contrast. ``sa``: j's local contrast."""
+
+    def __init__(self, gray_j: np.ndarray, gray_i: np.ndarray, K: np.ndarray, pose_j: Pose, pose_i: Pose,
+                 window: int, roi: tuple[int, int, int, int] | None = None):
+        h, w = gray_i.shape
+        y0, y1, x0, x1 = roi if roi is not None else (0, gray_j.shape[0], 0, gray_j.shape[1])
+        self.window, self.h, self.w = window, h, w
+        self.a = a = gray_j[y0:y1, x0:x1].astype(np.float32)
+        self.ma = ma = _box(a, window)
+        va = _box(a * a, window) - ma * ma
+        self.sa = np.sqrt(np.maximum(va, 0))
+        self.gi = gray_i.astype(np.float32)
+        uu, vv = np.meshgrid(np.arange(x0, x1, dtype=np.float32), np.arange(y0, y1, dtype=np.float32))
+        self.ray = ray = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], axis=-1)
+        Ri = pose_i.rotation.astype(np.float32)
+        self.B = ray @ (Ri.T @ pose_j.rotation.astype(np.float32)).T
+        self.A = (Ri.T @ (pose_j.position - pose_i.position)).astype(np.float32)
+        self.f = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
+
+    def project(self, dj: np.ndarray):
+        A, B, (fx, fy, cx, cy), w, h = self.A, self.B, self.f, self.w, self.h
+        d = np.where(np.isfinite(dj), dj, np.nan).astype(np.float32)
+        z = A[2] + d * B[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mx = fx * (A[0] + d * B[..., 0]) / z + cx
+            my = fy * (A[1] + d * B[..., 1]) / z + cy
+        inside = np.isfinite(mx) & np.isfinite(my) & (z > 0) & (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+        return z, np.where(inside, mx, -10).astype(np.float32), np.where(inside, my, -10).astype(np.float32), inside
+
+    def ncc_at(self, mx: np.ndarray, my: np.ndarray):
+        a, ma, sa, window = self.a, self.ma, self.sa, self.window
+        b = cv2.remap(self.gi, mx, my, cv2.INTER_LINEAR)
+        mb = _box(b, window)
+        vb = _box(b * b, window) - mb * mb
+        cov = _box(a * b, window) - ma * mb
+        sb = np.sqrt(np.maximum(vb, 0))
+        den = sa * sb
+        out = cov / np.maximum(den, 1e-6)
+        out[(sa <= 1.0) | (sb <= 1.0)] = 0.0
+        return out, sb
+
+
 def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, depth_i: np.ndarray,
                       K: np.ndarray, pose_j: Pose, pose_i: Pose, window: int = 7, min_texture: float = 6.0,
                       visibility_m: float = 1.0, normal_j: np.ndarray | None = None,
@@ -343,41 +393,9 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
     inconsistent only when no surface within the pose uncertainty of T1 explains both
     images (a plane sweep restricted to T1's neighbourhood)."""
     h, w = gray_j.shape
-    a = gray_j.astype(np.float32)
-    ma = _box(a, window)
-    va = _box(a * a, window) - ma * ma
-    sa = np.sqrt(np.maximum(va, 0))
-    gi = gray_i.astype(np.float32)
+    warp = _Warp(gray_j, gray_i, K, pose_j, pose_i, window)
+    sa, project, ncc_at = warp.sa, warp.project, warp.ncc_at
     di = np.where(np.isfinite(depth_i), depth_i, 1e6).astype(np.float32)
-    # a pixel of j at z-depth d lands at xc = A + d * B in camera i (one affine map per
-    # pixel: the sweep below re-projects without back-projecting again)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    ray = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], axis=-1)
-    Ri = pose_i.rotation.astype(np.float32)
-    B = ray @ (Ri.T @ pose_j.rotation.astype(np.float32)).T
-    A = (Ri.T @ (pose_j.position - pose_i.position)).astype(np.float32)
-    fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
-
-    def project(dj):
-        d = np.where(np.isfinite(dj), dj, np.nan).astype(np.float32)
-        z = A[2] + d * B[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            mx = fx * (A[0] + d * B[..., 0]) / z + cx
-            my = fy * (A[1] + d * B[..., 1]) / z + cy
-        inside = np.isfinite(mx) & np.isfinite(my) & (z > 0) & (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-        return z, np.where(inside, mx, -10).astype(np.float32), np.where(inside, my, -10).astype(np.float32), inside
-
-    def ncc_at(mx, my):
-        b = cv2.remap(gi, mx, my, cv2.INTER_LINEAR)
-        mb = _box(b, window)
-        vb = _box(b * b, window) - mb * mb
-        cov = _box(a * b, window) - ma * mb
-        sb = np.sqrt(np.maximum(vb, 0))
-        den = sa * sb
-        out = cov / np.maximum(den, 1e-6)
-        out[(sa <= 1.0) | (sb <= 1.0)] = 0.0
-        return out, sb
-
     z, mx, my, inside = project(depth_j)
     zi = cv2.remap(di, mx, my, cv2.INTER_NEAREST)
     visible = inside & (np.abs(zi - z) < visibility_m + 0.01 * np.abs(z))
@@ -406,6 +424,109 @@ def photo_consistency(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarra
     vis = cv2.erode(visible.astype(np.uint8), np.ones((window, window), np.uint8)) > 0
     valid = vis & ((sa > min_texture) | (sb > min_texture))
     return np.where(valid, ncc, np.nan).astype(np.float32), valid
+
+
+def roof_sweep(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, K: np.ndarray, pose_j: Pose,
+               pose_i: Pose, candidates: np.ndarray, *, window: int = 7, min_ncc: float = 0.8,
+               uniqueness: float = 0.1, min_texture: float = 4.0, above_m: float = 2.5,
+               clearance_m: float = 3.0, px_step: float = 1.0, max_planes: int = 200, stride: int = 2,
+               min_pixels: int = 150, support_px: int = 10, min_support: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """New horizontal surfaces where the dense check found capture ``j`` inconsistent with
+    capture ``i`` through T1: a plane sweep over horizontal planes (not in the paper).
+
+    ``candidates (H, W) bool``: pixels of j to explain (inconsistent in this pair). For each
+    plane ``z = const`` between a metre under the lowest T1 point behind the candidates
+    and ``clearance_m`` under the lower camera, spaced by at most ``px_step`` pixels of
+    parallax in image i, j's pixels are warped into i through the plane and compared by
+    NCC (``window`` px, the dense check's ``_Warp``). A candidate takes its best plane when
+    the NCC there is at least ``min_ncc``, beats every plane more than two steps away by
+    ``uniqueness`` (repeated texture and slanted facades give no clear peak), its own window
+    has texture (``min_texture``), the plane lies ``above_m`` over the pixel's T1 point and
+    at least ``min_support`` other accepted pixels within ``support_px`` took the same plane
+    or the next (a roof is many neighbouring pixels on one plane; chance peaks scatter).
+    Why: a new roof is mostly weakly textured -- SIFT finds a handful of keypoints on it, so
+    triangulation gives a new building no points -- but its mottling is enough for a window
+    correlation once the right height is tried; an inconsistent pixel that a plane well over
+    T1 explains in both captures is new structure there.
+
+    Returns world points ``(N, 3)`` (the accepted candidates on a ``stride`` px grid) and
+    their pixels ``(N, 2)`` in j. Empty below ``min_pixels`` candidates."""
+    none = np.zeros((0, 3)), np.zeros((0, 2))
+    ys, xs = np.nonzero(candidates)
+    if len(ys) < min_pixels:
+        return none
+    h, w = gray_j.shape
+    pad = window
+    roi = (max(0, ys.min() - pad), min(h, ys.max() + pad + 1), max(0, xs.min() - pad), min(w, xs.max() + pad + 1))
+    warp = _Warp(gray_j, gray_i, K, pose_j, pose_i, window, roi)
+    y0, y1, x0, x1 = roi
+    cand = candidates[y0:y1, x0:x1] & (warp.sa > min_texture)
+    cand[(np.arange(y0, y1) % stride != 0)[:, None] | (np.arange(x0, x1) % stride != 0)[None, :]] = False
+    cy_, cx_ = np.nonzero(cand)
+    if len(cy_) < min_pixels // (stride * stride):
+        return none
+    Rj = pose_j.rotation.astype(np.float32)
+    wz = warp.ray[cy_, cx_] @ Rj[2]                       # world z of each candidate ray (per unit z-depth)
+    cz = np.float32(pose_j.position[2])
+    d1 = depth_j[y0:y1, x0:x1][cy_, cx_]
+    down = (wz < -1e-3) & np.isfinite(d1)
+    if not down.any():
+        return none
+    z1 = cz + d1 * wz                                     # T1 height behind each candidate
+    z_lo = float(np.min(z1[down])) - 1.0   # T1 itself among the planes: its pixels peak there
+    z_hi = float(min(pose_j.position[2], pose_i.position[2])) - clearance_m
+    if z_hi <= z_lo:
+        return none
+    # planes: a fine grid in inverse height under camera j, thinned to ~px_step of parallax
+    # at the candidates' extreme pixels
+    fine = cz - 1.0 / np.linspace(1.0 / (cz - z_lo), 1.0 / (cz - z_hi), 800)
+    probe = np.unique(np.r_[np.argmin(cx_), np.argmax(cx_), np.argmin(cy_), np.argmax(cy_)])
+    pr = warp.ray[cy_[probe], cx_[probe]]
+    dirs = pr @ Rj.T
+    pts = pose_j.position[None, None, :] + ((fine[:, None] - cz) / (dirs[None, :, 2]))[..., None] * dirs[None, :, :]
+    uv = project_points(pts.reshape(-1, 3), K, pose_i)
+    u, v = uv[0].reshape(len(fine), -1), uv[1].reshape(len(fine), -1)
+    step = np.nan_to_num(np.hypot(np.diff(u, axis=0), np.diff(v, axis=0)), nan=0.0).max(axis=1)
+    acc = np.r_[0.0, np.cumsum(step)]
+    # beyond an image's size of parallax from the lowest plane the warp leaves image i
+    span = min(acc[-1], float(max(h, w)))
+    planes = fine[np.unique(np.searchsorted(acc, np.arange(0.0, span + px_step, max(px_step, span / max_planes))).clip(0, len(fine) - 1))]
+    scores = np.full((len(planes), len(cy_)), -1.0, np.float32)
+    wz_all = warp.ray @ Rj[2]
+    for k, z in enumerate(planes):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dj = np.where(wz_all < -1e-3, (np.float32(z) - cz) / wz_all, np.nan).astype(np.float32)
+        _, mx, my, inside = warp.project(dj)
+        ncc, sb = warp.ncc_at(mx, my)
+        ok = inside & (sb > 1.0)
+        scores[k] = np.where(ok[cy_, cx_], ncc[cy_, cx_], -1.0)
+    kbest = np.argmax(scores, axis=0)
+    best = scores[kbest, np.arange(len(cy_))]
+    far = np.abs(np.arange(len(planes))[:, None] - kbest[None, :]) > 2
+    second = np.max(np.where(far, scores, -1.0), axis=0)
+    zb = planes[kbest]
+    ok = down & (best >= min_ncc) & (best - second >= uniqueness) & (zb >= z1 + above_m)
+    if not ok.any():
+        return none
+    # a roof is many neighbouring pixels on one plane; chance peaks (facades, streets) are
+    # scattered over the planes: keep a pixel with min_support accepted neighbours (within
+    # support_px) on its plane or the next one
+    gy, gx = cy_ // stride, cx_ // stride
+    grid = np.full((cand.shape[0] // stride + 1, cand.shape[1] // stride + 1), -10, np.int32)
+    grid[gy[ok], gx[ok]] = kbest[ok]
+    k_sup = 2 * max(1, support_px // stride) + 1
+    support = np.zeros(len(cy_), np.float32)
+    for k in np.unique(kbest[ok]):
+        near = cv2.boxFilter((np.abs(grid - k) <= 1).astype(np.float32), -1, (k_sup, k_sup), normalize=False,
+                             borderType=cv2.BORDER_CONSTANT)
+        at = ok & (kbest == k)
+        support[at] = near[gy[at], gx[at]] - 1.0
+    ok &= support >= min_support
+    if not ok.any():
+        return none
+    t = (zb[ok] - cz) / wz[ok]
+    X = pose_j.position[None, :] + t[:, None] * (warp.ray[cy_[ok], cx_[ok]] @ Rj.T)
+    return X.astype(float), np.stack([cx_[ok] + x0, cy_[ok] + y0], axis=1).astype(float)
 
 
 def stereo_range_compare(gray_i: np.ndarray, gray_j: np.ndarray, depth_i: np.ndarray, K: np.ndarray,

@@ -32,7 +32,7 @@ from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_m
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
                                area_occluders, extract_changes, new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
-from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare,
+from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare, roof_sweep,
                                 stereo_range_compare, two_view)
 from planning.config import LABEL_ID
 
@@ -306,7 +306,7 @@ class ChangePerception:
         # geometric cue: sparse ray-range points + dense photo-consistency
         t0 = time.perf_counter()
         changed_pts, changed_sign, changed_uv, same_pts, tall_uv = [], [], [], [], []
-        votes, partners, stereo = [], [], []
+        votes, partners, stereo, swept = [], [], [], []
         hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
         for fr, tv in pairs:
             if not tv.aligned:
@@ -333,6 +333,17 @@ class ChangePerception:
                                        depth_tolerance_m=p.dense_depth_tolerance_m,
                                        hidden=hidden_from(partner.position) if hidden_from is not None else None)
             votes.append(ncc)
+            if p.roof_sweep:
+                cand = np.isfinite(ncc) & (ncc < p.ncc_threshold) & ~dont & (r1.label != LABEL_ID["vegetation"])
+                sw, sw_uv = roof_sweep(gray, fr.gray, r1.depth, self.K_s, pose, partner, cand, window=p.ncc_window,
+                                       min_ncc=p.sweep_min_ncc, min_texture=p.min_texture, above_m=p.range_threshold_m)
+                if len(sw):
+                    d0, dc0 = ray_range_compare(self.scene, sw, pose.position, self.t1.face_labels)
+                    d1, dc1 = ray_range_compare(self.scene, sw, partner.position, self.t1.face_labels)
+                    keep = (d0 > thr) & (d1 > thr) & ~dc0 & ~dc1
+                    swept.append(sw[keep])
+                    changed_uv.append(sw_uv[keep])  # detection-scale pixels already
+                    stats["sweep_points"] = stats.get("sweep_points", 0) + int(keep.sum())
             if p.stereo_cue:
                 stereo.append(stereo_range_compare(gray, fr.gray, r1.depth, self.K_s, pose, partner, block=p.stereo_block,
                                                    scale=p.stereo_scale))
@@ -392,7 +403,7 @@ class ChangePerception:
         judged = self._judged(r1.depth, pose, partners, shape) | fused
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign,
                             np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label,
-                            judged)
+                            judged, np.concatenate(swept) if swept else np.zeros((0, 3)))
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]

@@ -181,6 +181,24 @@ def test_the_stereo_cue_is_off_by_default_and_quiet_where_nothing_changed():
     assert len(stereo) >= 3 and max(stereo) < 0.02
 
 
+def test_the_roof_sweep_finds_the_added_roof_and_nothing_where_nothing_changed():
+    """The experimental roof sweep (``roof_sweep``, docs/perception.md step 5c) in the
+    pipeline: its points lie on the added box's roof (25 m) and the box is still found
+    where it is; over an unchanged scene it adds no cluster."""
+    params = {**PARAMS, "roof_sweep": True}
+    t1 = box_mesh([KEPT, REMOVED], size=120, jitter=0.2)
+    cp, tracker, results = fly(t1, box_mesh([KEPT, ADDED], size=120, seed=3), _views(2), params=params)
+    swept = np.concatenate([f.record.t2_swept for f in cp.frames])
+    assert sum(r.stats.get("sweep_points", 0) for _, r in results) == len(swept) > 20
+    assert np.mean(np.abs(swept[:, 2] - ADDED[4]) < 1.5) > 0.8
+    x, y, sx, sy, _ = ADDED
+    assert np.mean((np.abs(swept[:, 0] - x) < sx / 2 + 1) & (np.abs(swept[:, 1] - y) < sy / 2 + 1)) > 0.8
+    best = max(hull_iou(t.points, box_corners(*ADDED)) for t in _targets(tracker))
+    assert best > 0.5
+    _, quiet_tracker, quiet = fly(t1, box_mesh([KEPT, REMOVED], size=120, seed=3), _views(1), seed=1, params=params)
+    assert all(not r.clusters for _, r in quiet) and quiet_tracker.current is None
+
+
 def test_pair_partners_come_from_further_back_when_the_latest_captures_cannot_pair():
     """``partner_history``: captures are kept for pairing up to that many; the newest valid
     partner is taken, and one far back is used when the latest are too close (an

@@ -64,6 +64,26 @@ def test_new_roof_takes_its_extent_from_the_masks():
     assert 0.8 * 6000 < with_extent[0].volume < 1.3 * 6000
 
 
+def test_swept_roof_points_alone_give_a_new_building_its_roof_extent():
+    """The roof sweep's points (``ViewRecord.t2_swept``, no triangulated point at all) on a
+    third of a new roof: an added change with the whole roof from the masks, as the
+    triangulated points give it; without them, the masks alone over open ground give
+    nothing (T1 ground in a mask is no evidence)."""
+    from dataclasses import replace
+
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 15)
+    views = _views(t1, _silhouette(new))
+    ground = GroundModel(t1)
+    params = DetectionParams(min_cluster_points=10)
+    assert extract_changes(views, ground, params) == []
+    swept = [replace(v, t2_swept=_roof_grid(-9, -3, -9, 9, 15.0)) for v in views]
+    out = extract_changes(swept, ground, params)
+    assert len(out) == 1 and out[0].kind == "added" and out[0].evidence["t2_added"] > 30
+    lo, hi = out[0].points.min(0), out[0].points.max(0)
+    assert lo[0] < -8 and hi[0] > 8 and lo[1] < -8 and hi[1] > 8 and hi[0] < 12 and lo[0] > -12
+
+
 @pytest.mark.parametrize("merge", [True, False])
 def test_a_new_roof_triangulated_in_two_patches_is_one_change(merge):
     """Two patches of triangulated roof points 6 m apart (two DBSCAN groups) each take the

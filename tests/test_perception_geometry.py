@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from perception.detect import appearance_mask
 from perception.features import Features
@@ -97,6 +98,31 @@ def test_two_view_rejects_an_alignment_far_from_the_reported_attitude():
     # a 0.5 deg sigma allows 2 deg: the correction it would need is refused, never applied
     assert tight.stats["attitude_change_deg"] > 2.0 and not tight.aligned
     assert dev(tight.poses[0].rotation, ra.rotation) < 0.5
+
+
+def test_a_pair_with_few_matches_is_used_down_to_min_inliers():
+    """45 matched points of one structure: a pair that the old floor of 60 inliers refused
+    aligns with the floor of 30 (``perception.min_inliers``) and recovers the poses; the
+    mission config's default reaches the perception core."""
+    from mission.config import PerceptionConfig
+    from perception.config import DetectionParams
+
+    mesh = box_mesh([(0, 0, 20, 20, 30), (-30, 25, 16, 12, 20), (30, -30, 14, 14, 12)], size=160)
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-10.0, 0, 80]), R), Pose(np.array([10.0, 3, 80]), R)
+    X = _visible_points(mesh, a, stride=6)
+    x1, x2 = _px(X, a), _px(X, b)
+    inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    pick = np.random.default_rng(0).choice(np.flatnonzero(inside), 45, replace=False)
+    x1, x2 = x1[pick], x2[pick]
+    ra, rb = Pose(a.position + [0.6, -0.4, 0.5], R), Pose(b.position + [-0.5, 0.3, -0.4], R)
+    with pytest.raises(ValueError, match="inliers"):
+        two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), min_inliers=60)
+    tv = two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), min_inliers=30)
+    assert tv.aligned and tv.stats["inliers"] >= 40
+    assert np.linalg.norm(tv.poses[0].position - a.position) < 0.3 and np.linalg.norm(tv.poses[1].position - b.position) < 0.3
+    assert DetectionParams.from_config(PerceptionConfig()).min_inliers == PerceptionConfig().min_inliers
+    assert DetectionParams.from_config(PerceptionConfig(min_inliers=45)).min_inliers == 45
 
 
 def test_ray_range_compare_signs_added_and_removed():
@@ -240,3 +266,44 @@ def test_dense_stereo_sees_a_textureless_roof_the_ncc_check_cannot():
     assert np.isnan(stereo_range_compare(ga, gb, da.depth, k, a, up)[0]).all()
     tilted = Pose(b.position, rotation_from_heading_tilt(90.0, 30.0)[0])
     assert np.isnan(stereo_range_compare(ga, gb, da.depth, k, a, tilted)[0]).all()
+
+
+def test_the_roof_sweep_puts_a_weakly_textured_new_roof_at_its_height():
+    """An added box (20 m) with a weak texture, where the NCC check finds the pair
+    inconsistent: the sweep of horizontal planes gives points on its roof, at its height
+    and inside its plan; unchanged ground offered as candidates gives none (its best
+    plane is T1 itself), and a partner that does not see the roof gives none either."""
+    from perception.features import to_gray
+    from perception.geometry import roof_sweep
+    from planning.scene import Material
+
+    cam = CameraConfig(width=320, height=240)
+    k = intrinsics_matrix(cam)
+    t1 = box_mesh([(0, 0, 20, 20, 35)], size=140)
+    t2 = box_mesh([(0, 0, 20, 20, 35), (-30, 20, 24, 20, 20)], size=140)
+    weak = cv2.GaussianBlur(np.random.default_rng(5).random((256, 256)).astype(np.float32), (0, 0), 6.0)
+    weak = (130 + 40 * (weak - weak.min()) / (weak.max() - weak.min())).astype(np.uint8)
+    t2.materials.append(Material("weak", np.ones(4, np.float32), np.repeat(weak[:, :, None], 3, 2)))
+    t2.face_material[t2.face_object == 2] = len(t2.materials) - 1
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-12.0, 4, 90]), R), Pose(np.array([6.0, 18, 90]), R)
+    world = Renderer(t2, "none")
+    ga, gb = (to_gray(world.render(cam, p.position, R).rgb, 1.0) for p in (a, b))
+    da, db = (Renderer(t1, "none").render(cam, p.position, R, with_rgb=False) for p in (a, b))
+    ncc, valid = photo_consistency(ga, gb, da.depth, db.depth, k, a, b, min_texture=4.0, normal_j=da.normal)
+    cand = valid & (ncc < 0.5)
+    z1 = np.where(np.isfinite(da.depth), da.depth, 1e9)
+    z2 = world.render(cam, a.position, R, with_rgb=False).depth
+    added = np.isfinite(z2) & (z2 < z1 - 5.0)
+    assert cand[added].mean() > 0.3
+    X, uv = roof_sweep(ga, gb, da.depth, k, a, b, cand)
+    assert len(X) >= 20
+    assert np.mean(np.abs(X[:, 2] - 20.0) < 1.0) > 0.9
+    inside = (np.abs(X[:, 0] + 30) < 13) & (np.abs(X[:, 1] - 20) < 11)
+    assert inside.mean() > 0.9
+    assert added[uv[:, 1].astype(int), uv[:, 0].astype(int)].mean() > 0.9
+    same = cv2.erode((np.abs(z2 - z1) < 0.5).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert len(roof_sweep(ga, gb, da.depth, k, a, b, same)[0]) < 10
+    far = Pose(np.array([60.0, -40, 90]), R)   # its image ends before the new box
+    gf, df = to_gray(world.render(cam, far.position, R).rgb, 1.0), Renderer(t1, "none").render(cam, far.position, R, with_rgb=False)
+    assert len(roof_sweep(ga, gf, da.depth, k, a, far, cand | same)[0]) < 10
