@@ -123,6 +123,8 @@ def test_a_pair_with_few_matches_is_used_down_to_min_inliers():
     assert np.linalg.norm(tv.poses[0].position - a.position) < 0.3 and np.linalg.norm(tv.poses[1].position - b.position) < 0.3
     assert DetectionParams.from_config(PerceptionConfig()).min_inliers == PerceptionConfig().min_inliers
     assert DetectionParams.from_config(PerceptionConfig(min_inliers=45)).min_inliers == 45
+    assert DetectionParams.from_config(PerceptionConfig(pair_partners=3)).pair_partners == 3
+    assert DetectionParams().pair_partners == PerceptionConfig().pair_partners
 
 
 def test_ray_range_compare_signs_added_and_removed():
