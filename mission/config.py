@@ -79,6 +79,8 @@ class PerceptionConfig(StrictModel):
     recent_views: int = Field(8, ge=2, description="Sec. 5: views used for 3D change extraction")
     detect_scale: float = Field(0.5, gt=0.05, le=1.0, description="image scale for feature detection")
     range_threshold_m: float = Field(2.5, gt=0, description="geometric cue: T1 vs T2 range difference threshold")
+    ratio: float = Field(0.8, gt=0, lt=1, description="feature matching: Lowe's ratio test (a match is kept when "
+                         "its distance is under this fraction of the second best)")
     pair_partners: int = Field(2, ge=1, le=8, description="geometric cue: earlier captures each new one is paired "
                                "with (the newest that overlap it)")
     min_inliers: int = Field(30, ge=8, description="geometric cue: essential-matrix inliers (and triangulated "

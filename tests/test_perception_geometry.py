@@ -125,6 +125,8 @@ def test_a_pair_with_few_matches_is_used_down_to_min_inliers():
     assert DetectionParams.from_config(PerceptionConfig(min_inliers=45)).min_inliers == 45
     assert DetectionParams.from_config(PerceptionConfig(pair_partners=3)).pair_partners == 3
     assert DetectionParams().pair_partners == PerceptionConfig().pair_partners
+    assert DetectionParams.from_config(PerceptionConfig(ratio=0.85)).ratio == 0.85
+    assert DetectionParams().ratio == PerceptionConfig().ratio
 
 
 def test_ray_range_compare_signs_added_and_removed():
