@@ -42,7 +42,7 @@ class DetectionParams:
     min_inliers: int = 30
     """essential-matrix inliers (and triangulated points) a pair needs; 60 until 2026-12-21
     (docs/perception.md, "Pairs with fewer matches"): beside tall structures and the site's
-    edge most pairs found 30-57"""
+    edge many pairs found 30-57"""
     gnss_sigma_m: float = 1.0
     """weak prior on camera centres in the scaled point-to-plane alignment"""
     attitude_sigma_deg: float = 0.5
