@@ -213,31 +213,42 @@ def test_dense_check_tolerates_a_common_pose_error_but_not_a_change():
     assert frac[1.5]["added"] > 0.5                                       # the change is not
 
 
-def test_dense_stereo_sees_a_textureless_roof_the_ncc_check_cannot():
-    """An added box with a uniform roof (20 m above T1 ground): the NCC check abstains on
-    its textureless interior, the semi-global stereo carries the roof's depth in from its
-    edges; unchanged ground and the standing textured tower agree with T1; the stereo mask
-    covers the roof; a pair with no baseline gives nothing."""
-    from perception.detect import stereo_mask
+def _added_box_pair(blur_px: float, grey: tuple[int, int]):
+    """T1: a 35 m tower on textured ground; T2 adds a 24 x 20 x 20 m box whose texture is
+    blurred noise (``blur_px``) over the grey levels ``grey = (lowest, span)``. Two nadir
+    captures 90 m up on a diagonal baseline. Returns ``(camera, K, t1, T2 renderer, (a, b)
+    poses, (ga, gb) grey T2 images, (da, db) T1 renders)``."""
     from perception.features import to_gray
-    from perception.geometry import stereo_range_compare
     from planning.scene import Material
 
     cam = CameraConfig(width=320, height=240)
     k = intrinsics_matrix(cam)
     t1 = box_mesh([(0, 0, 20, 20, 35)], size=140)
     t2 = box_mesh([(0, 0, 20, 20, 35), (-30, 20, 24, 20, 20)], size=140)
-    # the added box (object 2) gets a weak texture: grey levels within +-5 of 150, under the
-    # NCC check's texture floor (std 4) in a 7 px window
-    weak = cv2.GaussianBlur(np.random.default_rng(5).random((256, 256)).astype(np.float32), (0, 0), 1.5)
-    weak = (145 + 10 * (weak - weak.min()) / (weak.max() - weak.min())).astype(np.uint8)
+    weak = cv2.GaussianBlur(np.random.default_rng(5).random((256, 256)).astype(np.float32), (0, 0), blur_px)
+    weak = (grey[0] + grey[1] * (weak - weak.min()) / (weak.max() - weak.min())).astype(np.uint8)
     t2.materials.append(Material("weak", np.ones(4, np.float32), np.repeat(weak[:, :, None], 3, 2)))
     t2.face_material[t2.face_object == 2] = len(t2.materials) - 1
     R = rotation_from_heading_tilt(0.0, 0.0)[0]
-    a, b = Pose(np.array([-12.0, 4, 90]), R), Pose(np.array([6.0, 18, 90]), R)  # a diagonal baseline
+    a, b = Pose(np.array([-12.0, 4, 90]), R), Pose(np.array([6.0, 18, 90]), R)
     world = Renderer(t2, "none")
     ga, gb = (to_gray(world.render(cam, p.position, R).rgb, 1.0) for p in (a, b))
     da, db = (Renderer(t1, "none").render(cam, p.position, R, with_rgb=False) for p in (a, b))
+    return cam, k, t1, world, (a, b), (ga, gb), (da, db)
+
+
+def test_dense_stereo_sees_a_textureless_roof_the_ncc_check_cannot():
+    """An added box with a uniform roof (20 m above T1 ground): the NCC check abstains on
+    its textureless interior, the semi-global stereo carries the roof's depth in from its
+    edges; unchanged ground and the standing textured tower agree with T1; the stereo mask
+    covers the roof; a pair with no baseline gives nothing."""
+    from perception.detect import stereo_mask
+    from perception.geometry import stereo_range_compare
+
+    # the added box gets a weak texture: grey levels within +-5 of 150, under the NCC
+    # check's texture floor (std 4) in a 7 px window
+    cam, k, t1, world, (a, b), (ga, gb), (da, db) = _added_box_pair(blur_px=1.5, grey=(145, 10))
+    R = a.rotation
     z1 = np.where(np.isfinite(da.depth), da.depth, 1e9)
     z2 = world.render(cam, a.position, R, with_rgb=False).depth
     added = np.isfinite(z2) & (z2 < z1 - 5.0)
@@ -279,21 +290,9 @@ def test_the_roof_sweep_puts_a_weakly_textured_new_roof_at_its_height():
     plane is T1 itself), and a partner that does not see the roof gives none either."""
     from perception.features import to_gray
     from perception.geometry import roof_sweep
-    from planning.scene import Material
 
-    cam = CameraConfig(width=320, height=240)
-    k = intrinsics_matrix(cam)
-    t1 = box_mesh([(0, 0, 20, 20, 35)], size=140)
-    t2 = box_mesh([(0, 0, 20, 20, 35), (-30, 20, 24, 20, 20)], size=140)
-    weak = cv2.GaussianBlur(np.random.default_rng(5).random((256, 256)).astype(np.float32), (0, 0), 6.0)
-    weak = (130 + 40 * (weak - weak.min()) / (weak.max() - weak.min())).astype(np.uint8)
-    t2.materials.append(Material("weak", np.ones(4, np.float32), np.repeat(weak[:, :, None], 3, 2)))
-    t2.face_material[t2.face_object == 2] = len(t2.materials) - 1
-    R = rotation_from_heading_tilt(0.0, 0.0)[0]
-    a, b = Pose(np.array([-12.0, 4, 90]), R), Pose(np.array([6.0, 18, 90]), R)
-    world = Renderer(t2, "none")
-    ga, gb = (to_gray(world.render(cam, p.position, R).rgb, 1.0) for p in (a, b))
-    da, db = (Renderer(t1, "none").render(cam, p.position, R, with_rgb=False) for p in (a, b))
+    cam, k, t1, world, (a, b), (ga, gb), (da, db) = _added_box_pair(blur_px=6.0, grey=(130, 40))
+    R = a.rotation
     ncc, valid = photo_consistency(ga, gb, da.depth, db.depth, k, a, b, min_texture=4.0, normal_j=da.normal)
     cand = valid & (ncc < 0.5)
     z1 = np.where(np.isfinite(da.depth), da.depth, 1e9)
