@@ -78,13 +78,21 @@ def test_scaled_alignment_fixes_scale_shift_and_tilt_with_a_gnss_prior():
     assert np.median(np.abs(d)) > 2.0
 
 
-def test_two_view_rejects_an_alignment_far_from_the_reported_attitude():
+def _three_box_pair():
+    """Three boxes on textured ground and two nadir captures 20 m apart, 80 m up: the mesh,
+    the poses, the pixels of capture a's visible T1 points in both images and which of them
+    fall inside image b."""
     mesh = box_mesh([(0, 0, 20, 20, 30), (-30, 25, 16, 12, 20), (30, -30, 14, 14, 12)], size=160)
     R = rotation_from_heading_tilt(0.0, 0.0)[0]
     a, b = Pose(np.array([-10.0, 0, 80]), R), Pose(np.array([10.0, 3, 80]), R)
     X = _visible_points(mesh, a, stride=6)
     x1, x2 = _px(X, a), _px(X, b)
     inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    return mesh, a, b, x1, x2, inside
+
+
+def test_two_view_rejects_an_alignment_far_from_the_reported_attitude():
+    mesh, a, b, x1, x2, inside = _three_box_pair()
     x1, x2 = x1[inside], x2[inside]
     tilt = cv2.Rodrigues(np.radians([3.0, 0.0, 0.0]).reshape(3, 1))[0]  # the attitude reported 3 deg off
     ra, rb = Pose(a.position, tilt @ a.rotation), Pose(b.position, tilt @ b.rotation)
@@ -107,15 +115,10 @@ def test_a_pair_with_few_matches_is_used_down_to_min_inliers():
     from mission.config import PerceptionConfig
     from perception.config import DetectionParams
 
-    mesh = box_mesh([(0, 0, 20, 20, 30), (-30, 25, 16, 12, 20), (30, -30, 14, 14, 12)], size=160)
-    R = rotation_from_heading_tilt(0.0, 0.0)[0]
-    a, b = Pose(np.array([-10.0, 0, 80]), R), Pose(np.array([10.0, 3, 80]), R)
-    X = _visible_points(mesh, a, stride=6)
-    x1, x2 = _px(X, a), _px(X, b)
-    inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    mesh, a, b, x1, x2, inside = _three_box_pair()
     pick = np.random.default_rng(0).choice(np.flatnonzero(inside), 45, replace=False)
     x1, x2 = x1[pick], x2[pick]
-    ra, rb = Pose(a.position + [0.6, -0.4, 0.5], R), Pose(b.position + [-0.5, 0.3, -0.4], R)
+    ra, rb = Pose(a.position + [0.6, -0.4, 0.5], a.rotation), Pose(b.position + [-0.5, 0.3, -0.4], b.rotation)
     with pytest.raises(ValueError, match="inliers"):
         two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), min_inliers=60)
     tv = two_view(x1, x2, K, ra, rb, mesh.raycasting_scene(), min_inliers=30)
