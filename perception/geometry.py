@@ -436,8 +436,9 @@ def roof_sweep(gray_j: np.ndarray, gray_i: np.ndarray, depth_j: np.ndarray, K: n
 
     ``candidates (H, W) bool``: pixels of j to explain (inconsistent in this pair). For each
     plane ``z = const`` between a metre under the lowest T1 point behind the candidates
-    and ``clearance_m`` under the lower camera, spaced by at most ``px_step`` pixels of
-    parallax in image i, j's pixels are warped into i through the plane and compared by
+    and ``clearance_m`` under the lower camera, ``px_step`` pixels of parallax apart in
+    image i (wider where more than ``max_planes`` would be needed over at most an image's
+    size of parallax), j's pixels are warped into i through the plane and compared by
     NCC (``window`` px, the dense check's ``_Warp``). A candidate takes its best plane when
     the NCC there is at least ``min_ncc``, beats every plane more than two steps away by
     ``uniqueness`` (repeated texture and slanted facades give no clear peak), its own window
