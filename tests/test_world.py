@@ -84,6 +84,9 @@ def test_hulls_are_closed_and_contain_the_changed_buildings(city):
             assert not _object_vertices(b.t1, obj).size
             pts = _object_vertices(b.t2, obj)
             assert len(pts) and _inside(ch.vertices, pts).max() < 1e-3
+            # its site was cleared: no T2 tree grows through the new building
+            veg = b.t2.vertices[np.unique(b.t2.faces[b.t2.face_labels == LABEL_ID["vegetation"]])]
+            assert not len(veg) or _inside(ch.vertices, veg).min() > 0.0
         elif entry["what"] == "removed":
             assert not _object_vertices(b.t2, obj).size
             pts = _object_vertices(b.t1, obj)  # the reconstruction: 0.2-0.5 m noise
@@ -229,6 +232,19 @@ def test_layout_has_low_and_high_buildings_and_varied_roofs():
     assert {b.roof for b in lay.buildings} == {"flat", "gable", "hip", "stepped"}
     assert any(len(b.footprint) == 6 for b in lay.buildings)  # L shapes
     assert lay.river is not None and lay.roads_x and lay.roads_y and len(lay.trees) > 100 and lay.parking
+
+
+def test_trees_are_cleared_where_a_building_goes_up():
+    from mission.world.synth import _clear_of
+
+    l_shape = np.array([[0, 0], [20, 0], [20, 10], [10, 10], [10, 20], [0, 20]], float)
+    trees = [(5.0, 5.0, 3.0, 10.0),    # inside
+             (22.0, 5.0, 3.0, 10.0),   # outside, its crown over the wall
+             (13.0, 13.0, 3.0, 10.0),  # in the notch, its crown over both walls
+             (16.5, 16.5, 1.0, 8.0),   # in the notch, clear of the walls
+             (30.0, 30.0, 3.0, 10.0)]  # far away
+    assert _clear_of(trees, [l_shape]) == [trees[3], trees[4]]
+    assert _clear_of(trees, []) == trees
 
 
 def test_t1_geometry_is_a_noisy_reconstruction(city):

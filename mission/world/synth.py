@@ -748,18 +748,45 @@ def water_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator) -> list
     return [Part("water_river", "river", v, f, _planar_uv(v[:, :2], rng), np.ones((len(v), 3), np.float32), subdivide=False, displace=False)]
 
 
-def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed: bool, growth: float = 1.0) -> list[Part]:
-    """Tree crowns (lumpy ellipsoids) and trunks, merged per ~100 m cell."""
+def _clear_of(trees: list[tuple[float, float, float, float]], footprints: list[np.ndarray],
+              margin_m: float = 1.0) -> list[tuple[float, float, float, float]]:
+    """The ``trees`` whose crown (radius plus ``margin_m``) reaches no polygon of
+    ``footprints``: a site is cleared before a building goes up on it."""
+    keep = []
+    for t in trees:
+        p, r = np.array(t[:2]), t[2] + margin_m
+        if not any(_in_or_near(p, np.asarray(f, float), r) for f in footprints):
+            keep.append(t)
+    return keep
+
+
+def _in_or_near(p: np.ndarray, poly: np.ndarray, r: float) -> bool:
+    """Point ``p (2,)`` inside the polygon ``poly (K, 2)`` or within ``r`` of its boundary."""
+    from matplotlib.path import Path as MplPath
+
+    if MplPath(poly).contains_point(p):
+        return True
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+    return bool(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)) < r)
+
+
+def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed: bool, growth: float = 1.0,
+               cleared: list[np.ndarray] = ()) -> list[Part]:
+    """Tree crowns (lumpy ellipsoids) and trunks, merged per ~100 m cell; none where a
+    footprint of ``cleared`` (the buildings T2 adds) stands."""
     import trimesh
 
-    if not lay.trees:
+    trees = _clear_of(lay.trees, list(cleared)) if len(cleared) else lay.trees
+    if not trees:
         return []
     ico = trimesh.creation.icosphere(subdivisions=1)
     iv, iface = np.asarray(ico.vertices), np.asarray(ico.faces, np.int64)
     cells: dict[tuple[int, int], list[Part]] = {}
-    tr = np.asarray(lay.trees)
+    tr = np.asarray(trees)
     gz = terrain(tr[:, :2])
-    for (x, y, r, h), z in zip(lay.trees, gz):
+    for (x, y, r, h), z in zip(trees, gz):
         tr_rng = np.random.default_rng([int(abs(x) * 100), int(abs(y) * 100)])  # same tree in T1 and T2
         r = r * growth
         # T2: lumpy crowns; T1 (a reconstruction): smooth blobs
@@ -989,11 +1016,15 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     terrain2.pits = list(lay.pits)
     t1_b = lay.buildings
 
-    def common(terrain, detailed, buildings, veh_seed, growth):
+    # T2's new buildings stand where T1 may have had trees (a park, a green lot): cleared
+    t1_ids = {b.id for b in t1_b}
+    added = [b.footprint for b in t2_buildings if b.id not in t1_ids]
+
+    def common(terrain, detailed, buildings, veh_seed, growth, cleared=()):
         parts = terrain_parts(lay, terrain, np.random.default_rng([seed, 11]), t2=detailed)
         roads, bridges = road_parts(lay, terrain, np.random.default_rng([seed, 12]))
         parts += roads + bridges + water_parts(lay, terrain, np.random.default_rng([seed, 13]))
-        parts += tree_parts(lay, terrain, np.random.default_rng([seed, 14]), detailed, growth)
+        parts += tree_parts(lay, terrain, np.random.default_rng([seed, 14]), detailed, growth, cleared)
         parts += vehicle_parts(lay, terrain, np.random.default_rng([seed, veh_seed]))
         parts += boat_parts(lay, terrain, np.random.default_rng([seed, veh_seed + 1]))
         for b in buildings:
@@ -1007,7 +1038,7 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     say("T1 baked light")
     bake_light(p1, T1_SUN)
     say("T2 geometry")
-    p2 = common(terrain2, True, t2_buildings, 40, 1.04)
+    p2 = common(terrain2, True, t2_buildings, 40, 1.04, added)
     _large_scale_variation(p2, np.random.default_rng([seed, 30]))
     _large_scale_variation(p2, np.random.default_rng([seed, 32]), amp=0.04)  # wear since T1
     say("textures")
