@@ -240,8 +240,8 @@ def test_trees_are_cleared_where_a_building_goes_up():
     l_shape = np.array([[0, 0], [20, 0], [20, 10], [10, 10], [10, 20], [0, 20]], float)
     trees = [(5.0, 5.0, 3.0, 10.0),    # inside
              (22.0, 5.0, 3.0, 10.0),   # outside, its crown over the wall
-             (13.0, 13.0, 3.0, 10.0),  # in the notch, its crown over both walls
-             (16.5, 16.5, 1.0, 8.0),   # in the notch, clear of the walls
+             (16.5, 16.5, 1.0, 8.0),   # in the notch: inside the bounding box
+             (25.0, 5.0, 3.0, 10.0),   # crown 1 m off the wall: clear
              (30.0, 30.0, 3.0, 10.0)]  # far away
     assert _clear_of(trees, [l_shape]) == [trees[3], trees[4]]
     assert _clear_of(trees, []) == trees

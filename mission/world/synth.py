@@ -349,17 +349,25 @@ def make_layout(size: float, rng: np.random.Generator, *, river: bool = True) ->
         yr = lay.river_y(np.array([t[0] for t in lay.trees])) if lay.trees else np.zeros(0)
         lay.trees = [t for t, y in zip(lay.trees, yr) if abs(t[1] - y) > lay.river[3] + 4]
     # trees never inside a building footprint
-    if lay.buildings and lay.trees:
-        keep = []
-        boxes = np.array([[b.footprint[:, 0].min(), b.footprint[:, 1].min(), b.footprint[:, 0].max(), b.footprint[:, 1].max()]
-                          for b in lay.buildings])
-        for t in lay.trees:
-            m = 1.0 + t[2]
-            inside = (boxes[:, 0] - m < t[0]) & (t[0] < boxes[:, 2] + m) & (boxes[:, 1] - m < t[1]) & (t[1] < boxes[:, 3] + m)
-            if not inside.any():
-                keep.append(t)
-        lay.trees = keep
+    lay.trees = _clear_of(lay.trees, [b.footprint for b in lay.buildings])
     return lay
+
+
+def _clear_of(trees: list[tuple[float, float, float, float]], footprints: list[np.ndarray],
+              margin_m: float = 1.0) -> list[tuple[float, float, float, float]]:
+    """The ``trees`` whose crown (radius plus ``margin_m``) reaches the bounding box of no
+    polygon of ``footprints``: no tree grows inside a building, and a site is cleared
+    before a building goes up on it."""
+    if not trees or not len(footprints):
+        return list(trees)
+    boxes = np.array([[f[:, 0].min(), f[:, 1].min(), f[:, 0].max(), f[:, 1].max()] for f in map(np.asarray, footprints)])
+    keep = []
+    for t in trees:
+        m = margin_m + t[2]
+        inside = (boxes[:, 0] - m < t[0]) & (t[0] < boxes[:, 2] + m) & (boxes[:, 1] - m < t[1]) & (t[1] < boxes[:, 3] + m)
+        if not inside.any():
+            keep.append(t)
+    return keep
 
 
 # ------------------------------------------------------------------ changes
@@ -748,37 +756,13 @@ def water_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator) -> list
     return [Part("water_river", "river", v, f, _planar_uv(v[:, :2], rng), np.ones((len(v), 3), np.float32), subdivide=False, displace=False)]
 
 
-def _clear_of(trees: list[tuple[float, float, float, float]], footprints: list[np.ndarray],
-              margin_m: float = 1.0) -> list[tuple[float, float, float, float]]:
-    """The ``trees`` whose crown (radius plus ``margin_m``) reaches no polygon of
-    ``footprints``: a site is cleared before a building goes up on it."""
-    keep = []
-    for t in trees:
-        p, r = np.array(t[:2]), t[2] + margin_m
-        if not any(_in_or_near(p, np.asarray(f, float), r) for f in footprints):
-            keep.append(t)
-    return keep
-
-
-def _in_or_near(p: np.ndarray, poly: np.ndarray, r: float) -> bool:
-    """Point ``p (2,)`` inside the polygon ``poly (K, 2)`` or within ``r`` of its boundary."""
-    from matplotlib.path import Path as MplPath
-
-    if MplPath(poly).contains_point(p):
-        return True
-    a, b = poly, np.roll(poly, -1, axis=0)
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
-    return bool(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)) < r)
-
-
 def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed: bool, growth: float = 1.0,
                cleared: list[np.ndarray] = ()) -> list[Part]:
     """Tree crowns (lumpy ellipsoids) and trunks, merged per ~100 m cell; none where a
     footprint of ``cleared`` (the buildings T2 adds) stands."""
     import trimesh
 
-    trees = _clear_of(lay.trees, list(cleared)) if len(cleared) else lay.trees
+    trees = _clear_of(lay.trees, list(cleared))
     if not trees:
         return []
     ico = trimesh.creation.icosphere(subdivisions=1)
