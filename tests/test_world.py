@@ -84,9 +84,6 @@ def test_hulls_are_closed_and_contain_the_changed_buildings(city):
             assert not _object_vertices(b.t1, obj).size
             pts = _object_vertices(b.t2, obj)
             assert len(pts) and _inside(ch.vertices, pts).max() < 1e-3
-            # its site was cleared: no T2 tree grows through the new building
-            veg = b.t2.vertices[np.unique(b.t2.faces[b.t2.face_labels == LABEL_ID["vegetation"]])]
-            assert not len(veg) or _inside(ch.vertices, veg).min() > 0.0
         elif entry["what"] == "removed":
             assert not _object_vertices(b.t2, obj).size
             pts = _object_vertices(b.t1, obj)  # the reconstruction: 0.2-0.5 m noise
@@ -239,12 +236,30 @@ def test_trees_are_cleared_where_a_building_goes_up():
 
     l_shape = np.array([[0, 0], [20, 0], [20, 10], [10, 10], [10, 20], [0, 20]], float)
     trees = [(5.0, 5.0, 3.0, 10.0),    # inside
-             (22.0, 5.0, 3.0, 10.0),   # outside, its crown over the wall
+             (22.0, 5.0, 3.0, 10.0),   # outside, its crown over the wall: cleared
              (16.5, 16.5, 1.0, 8.0),   # in the notch: inside the bounding box
-             (25.0, 5.0, 3.0, 10.0),   # crown 1 m off the wall: clear
+             (25.0, 5.0, 3.0, 10.0),   # crown 2 m off the wall, beyond the 1 m margin: kept
              (30.0, 30.0, 3.0, 10.0)]  # far away
     assert _clear_of(trees, [l_shape]) == [trees[3], trees[4]]
     assert _clear_of(trees, []) == trees
+
+
+def test_a_building_added_on_a_park_has_no_tree_through_its_roof(tmp_path):
+    """Seed 3's added building goes up where T1 has a park: T1 keeps the trees, T2 has none
+    inside the new building (before 2026-12-22 they stood on through its roof)."""
+    from mission.world.synth import synth_bundle
+
+    root = synth_bundle(tmp_path / "park", size=170.0, n_changes=5, seed=3, texture_px=128, quiet=True)
+    b = load_bundle(root)
+    m = yaml.safe_load((root / "scene.yaml").read_text())
+    (ch,) = [c for e, c in zip(m["changes"], b.changes) if e["what"] == "added"]
+
+    def trees_inside(mesh) -> int:
+        veg = mesh.vertices[np.unique(mesh.faces[mesh.face_labels == LABEL_ID["vegetation"]])]
+        return int((_inside(ch.vertices, veg) < 0).sum()) if len(veg) else 0
+
+    assert trees_inside(b.t1) > 100
+    assert trees_inside(b.t2) == 0
 
 
 def test_t1_geometry_is_a_noisy_reconstruction(city):

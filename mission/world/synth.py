@@ -758,8 +758,8 @@ def water_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator) -> list
 
 def tree_parts(lay: Layout, terrain: Terrain, rng: np.random.Generator, detailed: bool, growth: float = 1.0,
                cleared: list[np.ndarray] = ()) -> list[Part]:
-    """Tree crowns (lumpy ellipsoids) and trunks, merged per ~100 m cell; none where a
-    footprint of ``cleared`` (the buildings T2 adds) stands."""
+    """Tree crowns (lumpy ellipsoids) and trunks, merged per ~100 m cell; none on the
+    sites of ``cleared`` (footprints of the buildings T2 adds, ``_clear_of``)."""
     import trimesh
 
     trees = _clear_of(lay.trees, list(cleared))
