@@ -97,6 +97,7 @@ class PlanningConfig(StrictModel):
     image_margin_px: float = Field(0.0, ge=0, description="visibility: samples this close to the border are not seen")
     omega: float = Field(3.0, gt=0, description="Eq. 5: weight of unvisited views")
     gamma: float = Field(2.0, ge=0, description="Eq. 5: weight of visited views")
+    explore_site_margin_m: float | None = Field(None, ge=0, description="opt-in: real-time (exploration) candidate views stand over the site, the convex hull of T1's samples in plan grown by this (m); null = anywhere over the padded target, as the paper (docs/online.md: fewer views, no better detection on four scenes)")
     top_k: int = Field(10, ge=1, description="Sec. 6: K best candidates, then the one nearest the drone")
     phi: float = Field(0.3, gt=0, lt=1, description="Sec. 5: IoU threshold of the target merge rule")
     tsp_search: Literal["descent", "guided"] = Field("descent", description="TSP search (planning.tour): descent = local optimum, the same tour under any load; guided = guided local search for tsp_time_limit_s, clock-dependent")

@@ -391,7 +391,7 @@ class OnlinePlanner:
         samples = self._target_samples(hull)
         # real-time pool V_rt: Poisson-disk positions over the padded hull; positions made
         # for an earlier version of this target are kept where the new region covers them
-        region = view_region(hull[:, :2], self._lpad(hull))
+        region = self._view_region(hull)
         pool: list[int] = []
         covered = None
         if previous is not None:
@@ -424,6 +424,34 @@ class OnlinePlanner:
         coverable = np.asarray(cols.sum(axis=0)).ravel() > 0
         views_spent = previous.views_spent if previous is not None else 0
         self.target = _Target(target.id, hull.copy(), samples, cols, coverable, n, covered, pool, views_spent)
+
+    def _view_region(self, hull: np.ndarray):
+        """Where V_rt may stand: the hull padded by l_pad (Algorithm 2), cut to the site
+        (``explore_site_margin_m``: the plan convex hull of S_prior grown by it). A view
+        beyond the site's edge looks at T1 with part of its image on nothing T1 knows: on
+        five 300 m rehearsal scenes 19-51 % of the exploration captures stood outside the
+        site, and 28-51 % of those aligned against 60-77 % inside. Opt-in: flown on four of
+        them it saved 10 % of the views but found no more (docs/online.md). Where the cut
+        leaves less than one Poisson disk, the padded hull alone."""
+        region = view_region(hull[:, :2], self._lpad(hull))
+        site = self._site
+        if site is None:
+            return region
+        cut = region.intersection(site)
+        if cut.is_empty or cut.area < np.pi * self.cfg.realtime_radius_m ** 2:
+            return region
+        return cut
+
+    @property
+    def _site(self):
+        if not hasattr(self, "_site_region"):
+            import shapely
+
+            margin = getattr(self.cfg, "explore_site_margin_m", None)
+            pts = self.samples.points[:, :2] if len(self.samples.points) else np.zeros((0, 2))
+            self._site_region = None if margin is None or len(pts) < 3 else \
+                shapely.convex_hull(shapely.multipoints(pts)).buffer(float(margin), join_style="mitre")
+        return self._site_region
 
     def _lpad(self, hull: np.ndarray) -> float:
         from planning.candidate_views import padding_margin
@@ -780,5 +808,5 @@ class OnlinePlanner:
         cols = self._target_cols(hull, samples)
         n = np.asarray(cols[self.visited].sum(axis=0)).ravel().astype(np.int64) if self.visited \
             else np.zeros(len(samples), np.int64)
-        region = view_region(hull[:, :2], self._lpad(hull))
+        region = self._view_region(hull)
         self.target = _Target(tid, hull, samples, cols, np.asarray(cols.sum(axis=0)).ravel() > 0, n, region, pool, views_spent)

@@ -320,3 +320,28 @@ def test_the_bridges_to_a_target_are_dropped_when_it_ends_on_the_way(world):
     nxt = p.next_view()
     assert nxt.mode != "explore" and nxt.stop != goal and nxt.stop not in old_leg
     assert p._leg_target is None and not set(old_leg) & set(p._leg)
+
+
+def test_exploration_views_stand_over_the_site_unless_told_otherwise(world):
+    """A change at the site's edge: with ``explore_site_margin_m`` 0 every real-time view
+    stands over the plan hull of T1's samples; with null (the paper's padded hull alone)
+    the same flight puts some of them beyond the edge."""
+    import shapely
+
+    from planning.online import OnlineOptions, OnlinePlanner
+
+    bundle, cfg, cam, paths = world
+    path, rig = paths["five"]
+    site = shapely.convex_hull(shapely.multipoints(path.samples.points[:, :2]))
+    outside = {}
+    for margin in (0.0, None):
+        c = cfg.model_copy(update={"explore_site_margin_m": margin})
+        p = OnlinePlanner(path, bundle.t1.raycasting_scene(), c, cam, rig, OnlineOptions(bridge_spacing_m=None))
+        flown, events = _fly(p, _box_target(center=(-100.0, 0.0)), detect_after=1)
+        assert events and events[0].reason == "all_seen"
+        rt = np.array([v.position[:2] for v in flown if v.source == "realtime"])
+        assert len(rt)
+        d = shapely.distance(site, shapely.points(rt)) * ~shapely.contains_xy(site, rt[:, 0], rt[:, 1])
+        outside[margin] = float(d.max())
+    assert outside[0.0] <= 1e-6
+    assert outside[None] > 5.0
