@@ -237,6 +237,24 @@ class GroundModel:
         return np.median(self.z[idx], axis=1)
 
 
+def face_points(tri: np.ndarray, spacing_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(points (M, 3), face (M,))``: the vertices and centroids of triangles ``tri (N, 3,
+    3)`` and points over the large ones (about one per ``spacing_m``^2, seeded), so a coarse
+    mesh's roof (two triangles of a box) is represented over its whole area."""
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    n = np.minimum(np.ceil(area / spacing_m**2).astype(np.int64), 4000)
+    n[area < 2 * spacing_m**2] = 0
+    rng = np.random.default_rng(0)
+    fi = np.repeat(np.arange(len(tri)), n)
+    r1, r2 = rng.random(len(fi)), rng.random(len(fi))
+    flip = r1 + r2 > 1
+    r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
+    t = tri[fi]
+    extra = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    faces = np.arange(len(tri))
+    return np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1), extra]), np.concatenate([np.repeat(faces, 3), faces, fi])
+
+
 class BuildingObjects:
     """T1 buildings as separate objects: connected pieces of the building-labelled faces
     of each source object (``planning.priors.building_groups``, so the buildings of one
@@ -260,20 +278,8 @@ class BuildingObjects:
         tri = mesh.vertices[mesh.faces[sel]]
         # connected pieces of each source object: a merged mesh's buildings come apart too
         obj = building_groups(mesh)[sel]
-        # vertices, centroids, and points over large faces (about one per spacing^2), so a
-        # coarse mesh's roof (two triangles of a box) is represented over its whole area
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        n = np.minimum(np.ceil(area / spacing_m**2).astype(np.int64), 4000)
-        n[area < 2 * spacing_m**2] = 0
-        rng = np.random.default_rng(0)
-        fi = np.repeat(np.arange(len(tri)), n)
-        r1, r2 = rng.random(len(fi)), rng.random(len(fi))
-        flip = r1 + r2 > 1
-        r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
-        t = tri[fi]
-        extra = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
-        pts = np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1), extra])
-        grp = np.concatenate([np.repeat(obj, 3), obj, obj[fi]])
+        pts, fi = face_points(tri, spacing_m)
+        grp = obj[fi]
         key = np.concatenate([np.floor(pts / 0.5).astype(np.int64), grp[:, None]], axis=1)
         _, first = np.unique(key, axis=0, return_index=True)
         first = np.sort(first)

@@ -151,6 +151,23 @@ class ChangePerception:
         cores = [t.core if len(t.core) else t.points for t in chosen]
         return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
 
+    def footprint_of(self, target, min_strength: float = 0.6, radius_m: float = 80.0):
+        """The rectangle in T1's street grid that bounds ``target``'s hull
+        (``perception.track.Target``; ``perception.footprint``) as ``(vertices (8, 3), theta,
+        strength)``, or None where it does not apply: not new structure clear of T1's
+        buildings, or no clear grid within ``radius_m`` (``strength < min_strength``)."""
+        from perception.footprint import BuildingPlan, WallField, applies, grid_orientation, rectangular_footprint
+
+        core = target.core if len(target.core) else target.points
+        if getattr(self, "_walls", None) is None:
+            self._walls, self._plan = WallField.of(self.t1), BuildingPlan(self.t1)
+        if not applies(target.kind, self._plan.over(core), self._plan.over(target.points)):
+            return None
+        theta, strength = grid_orientation(self._walls, target.hull_vertices[:, :2].mean(axis=0), radius_m)
+        if strength < min_strength:
+            return None
+        return rectangular_footprint(target.hull_vertices, theta), theta, strength
+
     def building_changes(self, core: np.ndarray) -> list[ChangeCluster] | None:
         """A change area's evidence as one change per T1 building it involves
         (``extract.area_building_changes``), or None (one change, or splitting is off)."""

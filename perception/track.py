@@ -73,6 +73,9 @@ class Target:
     """the flight's votes on its evidence (``perception.confirm.Confirmation.as_dict``), once checked"""
     split_of: int | None = None
     """the tracked area this one was split from, one change per T1 building (``perception.split_by_building``)"""
+    footprint: dict | None = None
+    """the reported hull's footprint when it is not the evidence's hull: the rectangle in T1's
+    street grid (``perception.footprint``: ``{'shape': 'rectangle', 'grid_deg', 'grid_strength'}``)"""
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
@@ -88,6 +91,8 @@ class Target:
             out["confirmation"] = dict(self.confirmation)
         if self.split_of is not None:
             out["split_of"] = int(self.split_of)
+        if self.footprint is not None:
+            out["footprint"] = dict(self.footprint)
         return out
 
 
@@ -220,8 +225,25 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
 
         params = ConfirmParams.from_config(config)
         confirm = lambda ts: perception.confirm_targets(ts, params)  # noqa: E731
-    return final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
-                         occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
+    out = final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
+                        occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
+    if perception is not None and getattr(config, "new_building_footprint", "hull") == "rectangle" \
+            and hasattr(perception, "footprint_of"):
+        out = [regular_footprint(t, perception.footprint_of(t)) for t in out]
+    return out
+
+
+def regular_footprint(t: Target, box) -> Target:
+    """``t`` with the hull of ``box`` = ``(vertices (8, 3), theta, strength)`` from
+    ``ChangePerception.footprint_of`` (``perception.footprint``), or ``t`` itself (None)."""
+    if box is None:
+        return t
+    V, F, vol = convex_hull(box[0])
+    if not len(F):
+        return t
+    return replace(t, hull_vertices=V, hull_faces=F, volume=vol,
+                   footprint={"shape": "rectangle", "grid_deg": round(float(np.degrees(box[1])), 2),
+                              "grid_strength": round(float(box[2]), 3), "hull_volume_m3": round(float(t.volume), 1)})
 
 
 def split_areas_by_building(targets: list[Target], parts_of, tracker: "TargetTracker") -> list[Target]:

@@ -63,6 +63,11 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     assert len(kept) >= len(summary["changes"]) and all(a["views"] >= 3 for a in kept)
     props = [f["properties"] for f in json.loads((out / "changes.geojson").read_text())["features"]]
     assert all(p["confirmation"]["kept"] and p["confirmation"]["voted"] >= 10 for p in props)
+    # the new box stands clear of T1's building: its footprint is the rectangle in the grid
+    # of that building's walls (perception.footprint), no smaller than its evidence's hull
+    added = [p for p in props if p["kind"] == "added"]
+    assert added and all(p["footprint"]["shape"] == "rectangle" and abs(p["footprint"]["grid_deg"]) < 1.0
+                         and p["volume_m3"] >= p["footprint"]["hull_volume_m3"] for p in added)
     assert summary["planner"]["modes"]["explore"] >= 1
     assert summary["planner"]["prior_seen_fraction"] == 1.0
     ev = run_evaluate(out, root)

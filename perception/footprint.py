@@ -1,0 +1,125 @@
+"""The footprint of a new building: a rectangle in the local street grid (not in the paper).
+
+Why. The paper's change area is the convex hull of the points DUSt3R reconstructs from the
+latest eight images (Sec. 5). Revisit's classical evidence for a new building is its
+roof: triangulated points fix the height, the diff masks give the extent
+(``perception.extract.roof_plane_points``). Masks cover a new roof in part (a weakly
+textured roof that resembles what stood there), so the hull of the evidence is a
+polygon inside the roof that cuts its corners: measured on 13 added buildings in nine
+flights of five 300 m rehearsal scenes, the hulls' volume IoU was 0.32-0.73 (mean 0.55;
+with the rectangle 0.63, docs/perception.md).
+
+What. Buildings in a city stand in the street grid of their neighbours. The local grid's
+direction is read from T1 itself: the building walls (faces labelled building, normal
+within ``max_wall_nz`` of horizontal) within ``radius_m`` of the area, each wall's
+azimuth folded modulo 90 degrees (the four sides of a rectangle agree) and averaged
+as ``exp(4 i theta)`` weighted by area. ``strength`` is the length of that mean (1: every
+wall on one grid; a rotated and an unrotated block half and half: 0). Where the grid is
+clear (``strength >= min_strength``) a new building's footprint is the rectangle, in that
+grid, that bounds its evidence; its height range stays the hull's. Elsewhere the hull
+stays. Only areas of new structure standing clear of every T1 building get the
+rectangle (``applies``): a raised or extended building's volume is completed with its
+T1 building (``perception.extract.BuildingObjects``), which already gives its shape, and
+an excavation keeps its hull (its sloped sides: a rectangle lowered 7 of 9 pits' IoU).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WallField:
+    """T1's building walls in plan: ``xy (N, 2)`` face centroids, ``c4``/``s4 (N,)`` the
+    area-weighted ``cos``/``sin`` of four times each wall normal's azimuth."""
+
+    xy: np.ndarray
+    c4: np.ndarray
+    s4: np.ndarray
+
+    @classmethod
+    def of(cls, mesh, max_wall_nz: float = 0.3) -> "WallField":
+        """From a ``planning.scene.Mesh`` (``vertices``, ``faces``, ``face_labels``)."""
+        from planning.config import LABEL_ID
+
+        sel = np.flatnonzero(np.asarray(mesh.face_labels) == LABEL_ID["building"])
+        if not len(sel):
+            return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+        tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[sel]]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        area2 = np.linalg.norm(cross, axis=1)
+        n = cross / np.maximum(area2, 1e-12)[:, None]
+        wall = (np.abs(n[:, 2]) <= max_wall_nz) & (area2 > 1e-9)
+        az = np.arctan2(n[wall, 1], n[wall, 0])
+        w = 0.5 * area2[wall] * np.hypot(n[wall, 0], n[wall, 1])
+        return cls(tri[wall].mean(axis=1)[:, :2], w * np.cos(4 * az), w * np.sin(4 * az))
+
+
+class BuildingPlan:
+    """Where T1 has buildings in plan: points over every building-labelled face
+    (``perception.extract.face_points``, about one per square metre) in a KD-tree. Unlike
+    ``perception.extract.BuildingObjects`` it needs no separate building objects (a merged
+    mesh has them too)."""
+
+    def __init__(self, mesh, spacing_m: float = 1.0):
+        from scipy.spatial import cKDTree
+
+        from perception.extract import face_points
+        from planning.config import LABEL_ID
+
+        sel = np.flatnonzero(np.asarray(mesh.face_labels) == LABEL_ID["building"])
+        tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[sel]]
+        pts = face_points(tri, spacing_m)[0] if len(sel) else np.zeros((0, 3))
+        self.tree = cKDTree(pts[:, :2]) if len(pts) else None
+
+    def over(self, points: np.ndarray, within_m: float = 1.0) -> np.ndarray:
+        """``(N,) bool``: ``points (N, >= 2)`` within ``within_m`` of a T1 building in plan."""
+        points = np.asarray(points, np.float64)
+        if self.tree is None or not len(points):
+            return np.zeros(len(points), bool)
+        d, _ = self.tree.query(points[:, :2], k=1, distance_upper_bound=within_m)
+        return np.isfinite(d)
+
+
+def grid_orientation(walls: WallField, center_xy: np.ndarray, radius_m: float = 80.0) -> tuple[float, float]:
+    """``(theta, strength)``: the street grid's direction (radians in [-pi/4, pi/4): a
+    rectangle's sides lie along ``theta`` and ``theta + pi/2``) from the walls within
+    ``radius_m`` of ``center_xy (2,)``, and the length of the mean of ``exp(4 i az)``
+    (module docstring). No wall near: ``(0.0, 0.0)``."""
+    if not len(walls.xy):
+        return 0.0, 0.0
+    near = np.sum((walls.xy - np.asarray(center_xy, np.float64)[:2]) ** 2, axis=1) <= radius_m**2
+    if not near.any():
+        return 0.0, 0.0
+    c, s = float(walls.c4[near].sum()), float(walls.s4[near].sum())
+    total = float(np.hypot(walls.c4[near], walls.s4[near]).sum())
+    if total <= 0:
+        return 0.0, 0.0
+    return float(np.arctan2(s, c) / 4.0), float(np.hypot(c, s) / total)
+
+
+def rectangular_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
+    """``(8, 3)``: the box whose plan is the rectangle along ``theta`` bounding
+    ``vertices (N, 3)`` and whose height range is theirs."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, -s], [s, c]])  # grid frame -> ENU
+    uv = v[:, :2] @ R  # ENU -> grid frame
+    (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+    corners = np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T
+    z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
+    return np.vstack([np.c_[corners, np.full(4, z0)], np.c_[corners, np.full(4, z1)]])
+
+
+def applies(kind: str, core_over: np.ndarray, points_over: np.ndarray, max_over: float = 0.1) -> bool:
+    """Whether an area gets the rectangle: new structure (``kind`` 'added') standing off
+    T1's buildings but for at most ``max_over`` of its evidence (``core_over (N,)`` bool:
+    the core's points within a metre of a T1 building in plan) and of its hull's points
+    (``points_over (M,)``: an extension's evidence stands beside its building, and its
+    completion brings that building into the hull's points)."""
+    core_over, points_over = np.asarray(core_over, bool), np.asarray(points_over, bool)
+    return (kind == "added" and len(core_over) >= 4 and len(points_over) >= 4
+            and float(core_over.mean()) <= max_over and float(points_over.mean()) <= max_over)
+
