@@ -137,6 +137,8 @@ class ChangePerception:
         # every capture's mask and judged pixels, for the flight's confirmation of the
         # change areas at the end (perception.confirm; 30 kB per capture)
         self.flight_views: list[FlightView] = []
+        # T1's walls and building plan for the footprint of new buildings (perception.footprint)
+        self._walls = self._plan = None
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
 
@@ -159,7 +161,7 @@ class ChangePerception:
         from perception.footprint import BuildingPlan, WallField, applies, grid_orientation, rectangular_footprint
 
         core = target.core if len(target.core) else target.points
-        if getattr(self, "_walls", None) is None:
+        if self._walls is None:  # built once, at the end of the flight
             self._walls, self._plan = WallField.of(self.t1), BuildingPlan(self.t1)
         if not applies(target.kind, self._plan.over(core), self._plan.over(target.points)):
             return None

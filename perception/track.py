@@ -75,7 +75,8 @@ class Target:
     """the tracked area this one was split from, one change per T1 building (``perception.split_by_building``)"""
     footprint: dict | None = None
     """the reported hull's footprint when it is not the evidence's hull: the rectangle in T1's
-    street grid (``perception.footprint``: ``{'shape': 'rectangle', 'grid_deg', 'grid_strength'}``)"""
+    street grid (``perception.footprint``: ``{'shape': 'rectangle', 'grid_deg', 'grid_strength',
+    'hull_volume_m3'}``, the last the evidence hull's volume)"""
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""

@@ -202,6 +202,14 @@ class OnlinePlanner:
         self.prior = prior_path
         self.samples: Samples = prior_path.samples
         ns = len(self.samples)
+        # the site real-time views stand over (``explore_site_margin_m``; None: anywhere)
+        margin = config.explore_site_margin_m
+        self._site = None
+        if margin is not None and ns >= 3:
+            import shapely
+
+            self._site = shapely.convex_hull(shapely.multipoints(self.samples.points[:, :2])).buffer(
+                float(margin), join_style="mitre")
         self.n_prior = np.zeros(ns, np.int64)  # n_i of prior samples
         self.q_prior = np.asarray(self.samples.prior, dtype=np.float64)
         # the samples whose being unseen keeps a prior stop in the path (Algorithm 1): the prior
@@ -434,24 +442,12 @@ class OnlinePlanner:
         them it saved 10 % of the views but found no more (docs/online.md). Where the cut
         leaves less than one Poisson disk, the padded hull alone."""
         region = view_region(hull[:, :2], self._lpad(hull))
-        site = self._site
-        if site is None:
+        if self._site is None:
             return region
-        cut = region.intersection(site)
+        cut = region.intersection(self._site)
         if cut.is_empty or cut.area < np.pi * self.cfg.realtime_radius_m ** 2:
             return region
         return cut
-
-    @property
-    def _site(self):
-        if not hasattr(self, "_site_region"):
-            import shapely
-
-            margin = getattr(self.cfg, "explore_site_margin_m", None)
-            pts = self.samples.points[:, :2] if len(self.samples.points) else np.zeros((0, 2))
-            self._site_region = None if margin is None or len(pts) < 3 else \
-                shapely.convex_hull(shapely.multipoints(pts)).buffer(float(margin), join_style="mitre")
-        return self._site_region
 
     def _lpad(self, hull: np.ndarray) -> float:
         from planning.candidate_views import padding_margin
