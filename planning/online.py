@@ -437,7 +437,7 @@ class OnlinePlanner:
         """Where V_rt may stand: the hull padded by l_pad (Algorithm 2), cut to the site
         (``explore_site_margin_m``: the plan convex hull of S_prior grown by it). A view
         beyond the site's edge looks at T1 with part of its image on nothing T1 knows: on
-        five 300 m rehearsal scenes 19-51 % of the exploration captures stood outside the
+        five 300 m rehearsal scenes 18-51 % of the exploration captures stood outside the
         site, and 28-51 % of those aligned against 60-77 % inside. Opt-in: flown on four of
         them it saved 10 % of the views but found no more (docs/online.md). Where the cut
         leaves less than one Poisson disk, the padded hull alone."""
