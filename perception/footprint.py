@@ -30,6 +30,14 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def _building_triangles(mesh) -> np.ndarray:
+    """``(N, 3, 3)`` the triangles of ``mesh``'s faces labelled building."""
+    from planning.config import LABEL_ID
+
+    sel = np.flatnonzero(np.asarray(mesh.face_labels) == LABEL_ID["building"])
+    return np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[sel]].reshape(-1, 3, 3)
+
+
 @dataclass(frozen=True)
 class WallField:
     """T1's building walls in plan: ``xy (N, 2)`` face centroids, ``c4``/``s4 (N,)`` the
@@ -42,12 +50,9 @@ class WallField:
     @classmethod
     def of(cls, mesh, max_wall_nz: float = 0.3) -> "WallField":
         """From a ``planning.scene.Mesh`` (``vertices``, ``faces``, ``face_labels``)."""
-        from planning.config import LABEL_ID
-
-        sel = np.flatnonzero(np.asarray(mesh.face_labels) == LABEL_ID["building"])
-        if not len(sel):
+        tri = _building_triangles(mesh)
+        if not len(tri):
             return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
-        tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[sel]]
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         area2 = np.linalg.norm(cross, axis=1)
         n = cross / np.maximum(area2, 1e-12)[:, None]
@@ -67,11 +72,9 @@ class BuildingPlan:
         from scipy.spatial import cKDTree
 
         from perception.extract import face_points
-        from planning.config import LABEL_ID
 
-        sel = np.flatnonzero(np.asarray(mesh.face_labels) == LABEL_ID["building"])
-        tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[sel]]
-        pts = face_points(tri, spacing_m)[0] if len(sel) else np.zeros((0, 3))
+        tri = _building_triangles(mesh)
+        pts = face_points(tri, spacing_m)[0] if len(tri) else np.zeros((0, 3))
         self.tree = cKDTree(pts[:, :2]) if len(pts) else None
 
     def over(self, points: np.ndarray, within_m: float = 1.0) -> np.ndarray:
