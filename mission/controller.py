@@ -30,6 +30,7 @@ rehearsal world finds the changes the rehearsal finds. What differs is the I/O:
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import logging
 import math
@@ -89,28 +90,45 @@ class FlyOptions:
 # --------------------------------------------------------------------------- tracker state
 
 
+def _thinned(a, seed: int, max_points: int, decimals: int) -> list:
+    a = np.asarray(a, float).reshape(-1, 3)
+    if len(a) > max_points:
+        a = a[np.random.default_rng(seed).choice(len(a), max_points, replace=False)]
+    return np.round(a, decimals).tolist()
+
+
 def _target_to_dict(t, max_points: int = 1500) -> dict:
-    pts = np.asarray(t.points, float)
-    if len(pts) > max_points:
-        pts = pts[np.random.default_rng(int(t.id)).choice(len(pts), max_points, replace=False)]
+    """One ``perception.track.Target`` as JSON: every field, the point sets thinned to
+    ``max_points`` (the log's size), so that a resumed flight confirms and reports the same."""
     return {"id": int(t.id), "kind": t.kind, "volume": float(t.volume), "updates": int(t.updates),
-            "history": list(t.history)[-20:], "points": np.round(pts, 3).tolist(),
+            "history": list(t.history)[-20:], "points": _thinned(t.points, int(t.id), max_points, 3),
             "hull_vertices": np.round(np.asarray(t.hull_vertices, float), 4).tolist(),
             "hull_faces": np.asarray(t.hull_faces, int).tolist(), "support": int(t.support),
             "seen_from": np.round(np.asarray(t.seen_from, float).reshape(-1, 3), 2).tolist(),
+            "core": _thinned(t.core, int(t.id) + 1, max_points, 3),
+            "confirmation": None if t.confirmation is None else dict(t.confirmation),
+            "split_of": None if t.split_of is None else int(t.split_of),
+            "footprint": None if t.footprint is None else dict(t.footprint),
             "excavation": bool(t.excavation)}
 
 
 def tracker_to_dict(tracker) -> dict:
-    """A ``perception.track.TargetTracker`` as JSON (points thinned for the log)."""
+    """A ``perception.track.TargetTracker`` as JSON (points thinned for the log): its
+    settings, its targets and its frame bookkeeping (which tentative areas to forget, the ids
+    given to split parts), everything ``tracker_from_dict`` needs to go on as before."""
     return {"phi": tracker.phi, "gap_m": tracker.gap_m, "union_excavations": tracker.union_excavations,
-            "next_id": int(tracker._next_id),
+            "min_updates": tracker.min_updates, "tentative_frames": tracker.tentative_frames,
+            "stronger": tracker.stronger, "refine_off_nadir_deg": tracker.refine_off_nadir_deg,
+            "next_id": int(tracker._next_id), "frame": int(tracker._frame),
+            "seen": {str(k): int(v) for k, v in tracker._seen.items()},
+            "split_ids": {str(k): [int(i) for i in v] for k, v in tracker._split_ids.items()},
             "last_position": np.asarray(tracker._last_position, float).tolist(),
             "current": None if tracker.current is None else _target_to_dict(tracker.current),
             "queue": [_target_to_dict(t) for t in tracker.queue], "done": [_target_to_dict(t) for t in tracker.done]}
 
 
 def tracker_from_dict(d: dict):
+    """The tracker of ``tracker_to_dict`` (records written before a key existed get its default)."""
     from perception.track import Target, TargetTracker
 
     def mk(r):
@@ -119,15 +137,65 @@ def tracker_from_dict(d: dict):
         return Target(np.asarray(r["points"], float).reshape(-1, 3), np.asarray(r["hull_vertices"], float).reshape(-1, 3),
                       np.asarray(r["hull_faces"], np.int64).reshape(-1, 3), r["kind"], int(r["id"]), float(r["volume"]),
                       int(r["updates"]), list(r["history"]), int(r.get("support", 0)),
-                      np.asarray(r.get("seen_from", []), float).reshape(-1, 3), excavation=bool(r.get("excavation", False)))
+                      np.asarray(r.get("seen_from", []), float).reshape(-1, 3),
+                      core=np.asarray(r.get("core", []), float).reshape(-1, 3), confirmation=r.get("confirmation"),
+                      split_of=r.get("split_of"), footprint=r.get("footprint"),
+                      excavation=bool(r.get("excavation", False)))
 
-    tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"], union_excavations=bool(d.get("union_excavations", True)))
+    defaults = TargetTracker()
+    tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"], union_excavations=bool(d.get("union_excavations", True)),
+                       min_updates=int(d.get("min_updates", defaults.min_updates)),
+                       tentative_frames=int(d.get("tentative_frames", defaults.tentative_frames)),
+                       stronger=float(d.get("stronger", defaults.stronger)),
+                       refine_off_nadir_deg=float(d.get("refine_off_nadir_deg", defaults.refine_off_nadir_deg)))
     tr._next_id = int(d["next_id"])
+    tr._frame = int(d.get("frame", 0))
+    tr._seen = {int(k): int(v) for k, v in d.get("seen", {}).items()}
+    tr._split_ids = {int(k): [int(i) for i in v] for k, v in d.get("split_ids", {}).items()}
     tr._last_position = np.asarray(d["last_position"], float)
     tr._current = mk(d["current"])
     tr._queue = [mk(r) for r in d["queue"]]
     tr._done = [mk(r) for r in d["done"]]
     return tr
+
+
+def journal_targets(state: dict, journalled: set[str]) -> tuple[dict, list[dict]]:
+    """The tracker state of ``tracker_to_dict`` with each target replaced by ``{'ref':
+    digest}``, and the targets not yet in the journal (``journalled``: their digests, updated).
+
+    The controller journals the tracker after every view; written whole, the explored areas
+    would be written again at each step and the log would grow with the square of the flight.
+    A target is journalled once per version (a ``target`` record); ``resolve_targets`` puts
+    the state back together."""
+    new: list[dict] = []
+
+    def ref(t):
+        if t is None:
+            return None
+        h = hashlib.sha1(json.dumps(t, sort_keys=True).encode()).hexdigest()[:20]
+        if h not in journalled:
+            journalled.add(h)
+            new.append({"digest": h, "target": t})
+        return {"ref": h}
+
+    out = dict(state, current=ref(state["current"]), queue=[ref(t) for t in state["queue"]],
+               done=[ref(t) for t in state["done"]])
+    return out, new
+
+
+def resolve_targets(state: dict, targets: dict[str, dict]) -> dict:
+    """``journal_targets`` undone: ``targets`` maps digests to the journalled targets.
+    A state written whole (logs before the references) passes unchanged."""
+    def get(t):
+        if t is None or "ref" not in t:
+            return t
+        if t["ref"] not in targets:
+            raise RevisitError(f"the log's planner state names target version {t['ref']}, which no 'target' "
+                               "record holds; the log is damaged")
+        return targets[t["ref"]]
+
+    return dict(state, current=get(state["current"]), queue=[get(t) for t in state["queue"]],
+                done=[get(t) for t in state["done"]])
 
 
 def _target_arrays(t):
@@ -194,6 +262,7 @@ class MissionController:
         self._sigint = 0
         self.home = None
         self._jlock = threading.RLock()
+        self._journalled_targets: set[str] = set()  #: digests of the tracker's targets in the log (``journal_targets``)
         self._track_mark = 0
         self._resyncing = False
         self.current: _Stop | None = None
@@ -472,7 +541,9 @@ class MissionController:
         self.planner = OnlinePlanner.from_dict(st["planner"], self.prior, self.bundle.t1.raycasting_scene(), P, cam, rig,
                                                self._planner_options())
         self.planner.step_times = list(st.get("step_times", []))
-        self.tracker = tracker_from_dict(st["tracker"])
+        targets = {r["digest"]: r["target"] for r in records if r["kind"] == "target"}
+        self._journalled_targets = set(targets)
+        self.tracker = tracker_from_dict(resolve_targets(st["tracker"], targets))
         c = st["counters"]
         self.fs.views_flown, self.fs.stops_flown, self.fs.skipped = c["views_flown"], c["stops_flown"], c.get("skipped", 0)
         self.fs.frame_times = list(st.get("frame_times", []))
@@ -1002,7 +1073,10 @@ class MissionController:
         self._write_hulls()
         self.record("track", publish=False, points=self.fs.track[self._track_mark:])
         self._track_mark = len(self.fs.track)
-        self.record("planner_state", publish=False, planner=self.planner.to_dict(), tracker=tracker_to_dict(self.tracker),
+        tracker_state, new_targets = journal_targets(tracker_to_dict(self.tracker), self._journalled_targets)
+        for t in new_targets:
+            self.record("target", publish=False, **t)
+        self.record("planner_state", publish=False, planner=self.planner.to_dict(), tracker=tracker_state,
                             decision=None if nxt is None else {"stop": int(nxt.stop), "mode": nxt.mode,
                                                                 "target_id": nxt.target_id, "gain": nxt.gain},
                             step_times=[round(x, 6) for x in self.planner.step_times],

@@ -381,3 +381,67 @@ def test_an_excavation_survives_the_journal_round_trip():
     (t,) = back.queue + ([back.current] if back.current else [])
     assert t.excavation and back.union_excavations is False
     assert tracker_from_dict(tracker_to_dict(TargetTracker())).union_excavations is True
+
+
+def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
+    """The journal round trip (``mission.controller.tracker_to_dict`` / ``tracker_from_dict``)
+    keeps the tracker's settings, each target's evidence core, confirmation, footprint and
+    split, and the frame bookkeeping: after the same further frames, the resumed tracker holds
+    the same targets as the one that never stopped."""
+    import json
+
+    from mission.controller import tracker_from_dict, tracker_to_dict
+
+    tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2, stronger=1.5, refine_off_nadir_deg=30.0)
+    roof = box_points([0, 0, 14], [10, 10, 15])
+    whole = lambda seed: np.concatenate([roof, box_points([0, 0, 0], [20, 20, 15], seed=seed)])
+    ghost = ChangeCluster(box_points([60, 0, 0], [70, 10, 10], seed=9), "removed")
+    tr.update([ChangeCluster(whole(1), "added", core=roof), ghost], OVER)
+    tr.update([ChangeCluster(whole(2), "added", core=roof)], OVER)  # confirms the area, not the ghost
+    t = tr.current
+    t.confirmation = {"voted": 10, "confirmed": 9, "views": 4, "share": 0.9, "kept": True}
+    t.footprint = {"shape": "rectangle", "grid_deg": 12.5, "grid_strength": 0.9, "hull_volume_m3": 321.0}
+    t.split_of = 7
+    split = tr.split_ids(t.id, 2)
+
+    back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
+    assert (back.min_updates, back.tentative_frames, back.stronger, back.refine_off_nadir_deg) == (2, 2, 1.5, 30.0)
+    r = back.current
+    np.testing.assert_allclose(r.core, t.core, atol=1e-3)
+    assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7
+    assert back.split_ids(t.id, 2) == split  # the parts keep their ids when the result is written again
+
+    for k in (tr, back):  # the ghost, seen once two frames ago, is forgotten by both
+        k.update([], OVER)
+        k.update([ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=3), "added")], OVER)
+    assert len(back.tentative) == len(tr.tentative) == 1
+    assert [x.id for x in back.tentative] == [x.id for x in tr.tentative]
+    assert back.current.id == tr.current.id and back._next_id == tr._next_id
+
+
+def test_the_journal_writes_each_version_of_a_target_once():
+    """``journal_targets``: at every stop the controller journals the tracker; a target that
+    did not change since is named by its digest, not written again, and ``resolve_targets``
+    gives back the whole state."""
+    from mission.controller import journal_targets, resolve_targets, tracker_from_dict, tracker_to_dict
+    from mission.errors import RevisitError
+
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 10]), "added")], OVER)
+    tr.finish_current()
+    tr.update([ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=1), "removed")], OVER)
+    seen: set[str] = set()
+    log: dict[str, dict] = {}
+    states = []
+    for far_end in (111.0, 111.0, 113.0):  # the current area grows at the third stop only
+        if far_end > 111:
+            tr.update([ChangeCluster(box_points([100, 0, 0], [far_end, 10, 10], seed=2), "removed")], OVER)
+        state, new = journal_targets(tracker_to_dict(tr), seen)
+        log.update({r["digest"]: r["target"] for r in new})
+        states.append((state, len(new)))
+    assert [n for _, n in states] == [2, 0, 1]  # the explored area is written once
+    back = tracker_from_dict(resolve_targets(states[-1][0], log))
+    assert back.current.points[:, 0].max() > 112 and len(back.done) == 1
+    np.testing.assert_allclose(back.done[0].points, tr.done[0].points, atol=1e-3)
+    with pytest.raises(RevisitError, match="damaged"):
+        resolve_targets(states[-1][0], {})
