@@ -183,6 +183,87 @@ def journal_targets(state: dict, journalled: set[str]) -> tuple[dict, list[dict]
     return out, new
 
 
+#: The columns of a ``planner_state`` record that only grow during a flight (the stops made
+#: online, the visited stops, the explored targets, the step and frame times): ``journal_columns`` writes their new
+#: entries only.
+APPEND_COLUMNS: tuple[tuple[str, ...], ...] = (
+    ("planner", "stops", "positions"), ("planner", "stops", "orientations"), ("planner", "stops", "sources"),
+    ("planner", "stops", "targets"), ("planner", "visited"), ("planner", "explored"), ("step_times",),
+    ("frame_times",))
+
+
+def _at(d: dict, path: tuple[str, ...]):
+    for k in path:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def _with(d: dict, path: tuple[str, ...], value) -> dict:
+    """A copy of ``d`` with ``value`` at ``path`` (only the dicts on the path are copied)."""
+    out = dict(d)
+    out[path[0]] = value if len(path) == 1 else _with(d[path[0]], path[1:], value)
+    return out
+
+
+def journal_columns(state: dict, last: dict | None) -> dict:
+    """``state`` (a ``planner_state`` payload) with each column of ``APPEND_COLUMNS`` written as
+    ``{'keep': k, 'add': tail}``: the first ``k`` entries are those of ``last``, the state
+    journalled before (whole, as ``resolve_columns`` rebuilds it).
+
+    Written whole, the stops made online (thousands on a city) and the visited list would be
+    written again after every view and the log would grow with the square of the flight. ``k``
+    is the common prefix, checked, so a column that changed anywhere is still exact. ``last``
+    must not share its lists with live state (``OnlinePlanner.to_dict`` returns copies)."""
+    out = state
+    for path in APPEND_COLUMNS:
+        cur = _at(state, path)
+        if cur is None:
+            continue
+        old = _at(last, path) if last is not None else None
+        keep = 0
+        if old is not None:
+            keep = min(len(old), len(cur))
+            if cur[:keep] != old[:keep]:
+                keep = next(i for i, (a, b) in enumerate(zip(cur, old)) if a != b)
+        out = _with(out, path, {"keep": keep, "add": cur[keep:]})
+    return out
+
+
+def resolve_columns(state: dict, last: dict | None) -> dict:
+    """``journal_columns`` undone against ``last``, the previous record's state resolved (None
+    for the first record). A state written whole (logs before the columns) passes unchanged."""
+    out = state
+    for path in APPEND_COLUMNS:
+        cur = _at(state, path)
+        if not (isinstance(cur, dict) and "keep" in cur):
+            continue
+        old = _at(last, path) if last is not None else None
+        keep = int(cur["keep"])
+        if keep and (old is None or len(old) < keep):
+            raise RevisitError(f"the log's planner state keeps {keep} entries of {'.'.join(path)} from the record "
+                               f"before it, which holds {0 if old is None else len(old)}; the log is damaged")
+        out = _with(out, path, (old[:keep] if keep else cur["add"][:0]) + cur["add"])
+    return out
+
+
+def planner_states(records: list[dict]) -> list[dict]:
+    """Every ``planner_state`` record of a log (``mission.journal.replay``) made whole again:
+    the append-only columns (``resolve_columns``) and the tracker's targets
+    (``resolve_targets``) put back, in log order."""
+    targets: dict[str, dict] = {}
+    out: list[dict] = []
+    last = None
+    for r in records:
+        if r["kind"] == "target":
+            targets[r["digest"]] = r["target"]
+        elif r["kind"] == "planner_state":
+            last = resolve_columns(r, last)
+            out.append(dict(last, tracker=resolve_targets(last["tracker"], targets)))
+    return out
+
+
 def resolve_targets(state: dict, targets: dict[str, dict]) -> dict:
     """``journal_targets`` undone: ``targets`` maps digests to the journalled targets.
     A state written whole (logs before the references) passes unchanged."""
@@ -263,6 +344,7 @@ class MissionController:
         self.home = None
         self._jlock = threading.RLock()
         self._journalled_targets: set[str] = set()  #: digests of the tracker's targets in the log (``journal_targets``)
+        self._last_state: dict | None = None  #: the append-only columns as last journalled (``journal_columns``)
         self._track_mark = 0
         self._resyncing = False
         self.current: _Stop | None = None
@@ -528,7 +610,7 @@ class MissionController:
         from planning.online import OnlinePlanner
 
         records = list(replay(self.out))
-        states = [r for r in records if r["kind"] == "planner_state"]
+        states = planner_states(records)
         frames = [r for r in records if r["kind"] == "frame"]
         views = [r for r in records if r["kind"] == "view"]
         tracks = [r for r in records if r["kind"] == "track"]
@@ -541,9 +623,9 @@ class MissionController:
         self.planner = OnlinePlanner.from_dict(st["planner"], self.prior, self.bundle.t1.raycasting_scene(), P, cam, rig,
                                                self._planner_options())
         self.planner.step_times = list(st.get("step_times", []))
-        targets = {r["digest"]: r["target"] for r in records if r["kind"] == "target"}
-        self._journalled_targets = set(targets)
-        self.tracker = tracker_from_dict(resolve_targets(st["tracker"], targets))
+        self._journalled_targets = {r["digest"] for r in records if r["kind"] == "target"}
+        self._last_state = {k: st[k] for k in ("planner", "step_times", "frame_times") if k in st}
+        self.tracker = tracker_from_dict(st["tracker"])
         c = st["counters"]
         self.fs.views_flown, self.fs.stops_flown, self.fs.skipped = c["views_flown"], c["stops_flown"], c.get("skipped", 0)
         self.fs.frame_times = list(st.get("frame_times", []))
@@ -1076,11 +1158,13 @@ class MissionController:
         tracker_state, new_targets = journal_targets(tracker_to_dict(self.tracker), self._journalled_targets)
         for t in new_targets:
             self.record("target", publish=False, **t)
-        self.record("planner_state", publish=False, planner=self.planner.to_dict(), tracker=tracker_state,
+        whole = {"planner": self.planner.to_dict(), "step_times": [round(x, 6) for x in self.planner.step_times],
+                 "frame_times": [round(x, 5) for x in self.fs.frame_times]}
+        columns = journal_columns(whole, self._last_state)
+        self._last_state = whole
+        self.record("planner_state", publish=False, **columns, tracker=tracker_state,
                             decision=None if nxt is None else {"stop": int(nxt.stop), "mode": nxt.mode,
                                                                 "target_id": nxt.target_id, "gain": nxt.gain},
-                            step_times=[round(x, 6) for x in self.planner.step_times],
-                            frame_times=[round(x, 5) for x in self.fs.frame_times],
                             counters={"view_id": self.fs.view_id, "seq": self.fs.seq, "views_flown": self.fs.views_flown,
                                       "stops_flown": self.fs.stops_flown, "skipped": self.fs.skipped,
                                       "flight_wall_s": round(self._flight_s(), 3)})

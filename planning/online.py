@@ -749,7 +749,7 @@ class OnlinePlanner:
             "erased": sorted(int(s) for s in self.erased),
             "pending": [int(s) for s in self.pending],
             "position": self.position.tolist(),
-            "explored": self.explored,
+            "explored": [dict(e) for e in self.explored],
             "target": None if t is None else {"id": int(t.id), "hull": t.hull.tolist(), "pool": [int(s) for s in t.pool],
                                              "views_spent": int(t.views_spent)},
             "leg": [int(s) for s in self._leg],

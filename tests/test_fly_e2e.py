@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mission.controller import planner_states
 from test_fly_e2e_support import (accepted_missions, check_result_folder, count_kind, harness, records, summary, tiny_config,
                                   tiny_scene, when)
 
@@ -241,7 +242,7 @@ async def test_ground_station_kill_then_resume_restores_the_planner(tiny, tmp_pa
                 proc.kill()
             proc.stderr.close()
         before = records(out)
-        last_state = [r for r in before if r["kind"] == "planner_state"][-1]
+        last_state = planner_states(before)[-1]
         views_before = [r for r in before if r["kind"] == "view"]
         await asyncio.sleep(0.5)
         st = h.sim.state()

@@ -122,9 +122,14 @@ def test_eq10_filter_gain_and_k_nearest_rule(world):
 
 def test_five_rig_stop_captures_five_views(world):
     p = _planner(world, "five", bridge_spacing_m=None)
+    v = p.next_view()
+    p.observe(v, _box_target())
+    saved = p.to_dict()                      # the controller keeps the last journalled state
+    frozen = json.loads(json.dumps(saved))
     flown, events = _fly(p, _box_target(), detect_after=1)
     assert events and events[0].seen_fraction == 1.0
     assert all(v.n_views == 5 for v in flown)
+    assert p.explored and saved == frozen    # a saved state shares no list with the planner
 
 
 def test_bridges_give_overlapping_pairs(world):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -445,3 +447,32 @@ def test_the_journal_writes_each_version_of_a_target_once():
     np.testing.assert_allclose(back.done[0].points, tr.done[0].points, atol=1e-3)
     with pytest.raises(RevisitError, match="damaged"):
         resolve_targets(states[-1][0], {})
+
+
+def test_the_journal_writes_the_growing_columns_once():
+    """``journal_columns``: the stops made online, the visited list and the step times only
+    grow; each ``planner_state`` record holds their new entries and ``planner_states`` gives
+    back every state whole, also where a column changed inside (then it is rewritten from
+    the first difference)."""
+    from mission.controller import journal_columns, planner_states
+    from mission.errors import RevisitError
+
+    def state(n, visited):
+        return {"planner": {"stops": {"positions": [[float(i), 0.0, 90.0] for i in range(n)],
+                                      "orientations": ["01234"] * n, "sources": "r" * n, "targets": [7] * n},
+                            "visited": list(visited), "pending": [3, 1]},
+                "step_times": [0.01] * len(visited), "frame_times": [], "tracker": {"current": None, "queue": [], "done": []}}
+
+    whole = [state(40, [0, 1]), state(40, [0, 1, 2]), state(90, [0, 1, 2, 5]), state(90, [0, 9, 2, 5, 6])]
+    records, last = [], None
+    for w in whole:
+        records.append({"kind": "planner_state", **journal_columns(w, last)})
+        last = w
+    visited = [r["planner"]["visited"] for r in records]
+    assert [v["keep"] for v in visited] == [0, 2, 3, 1]            # the change at index 1 is rewritten from there
+    assert [len(r["planner"]["stops"]["positions"]["add"]) for r in records] == [40, 0, 50, 0]
+    assert records[2]["planner"]["stops"]["sources"] == {"keep": 40, "add": "r" * 50}
+    assert [{k: v for k, v in r.items() if k != "kind"} for r in planner_states(records)] == whole
+    assert len(json.dumps(records[3])) < len(json.dumps(whole[3])) / 5
+    with pytest.raises(RevisitError, match="damaged"):
+        planner_states(records[1:])                                 # the first record is lost
