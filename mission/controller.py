@@ -184,8 +184,8 @@ def journal_targets(state: dict, journalled: set[str]) -> tuple[dict, list[dict]
 
 
 #: The columns of a ``planner_state`` record that only grow during a flight (the stops made
-#: online, the visited stops, the explored targets, the step and frame times): ``journal_columns`` writes their new
-#: entries only.
+#: online, the visited stops, the explored targets, the step and frame times):
+#: ``journal_columns`` writes their new entries only.
 APPEND_COLUMNS: tuple[tuple[str, ...], ...] = (
     ("planner", "stops", "positions"), ("planner", "stops", "orientations"), ("planner", "stops", "sources"),
     ("planner", "stops", "targets"), ("planner", "visited"), ("planner", "explored"), ("step_times",),
