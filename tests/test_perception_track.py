@@ -413,6 +413,15 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7
     assert back.split_ids(t.id, 2) == split  # the parts keep their ids when the result is written again
 
+    legacy = json.loads(json.dumps(tracker_to_dict(tr)))  # a log written before these keys existed
+    for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "frame", "seen", "split_ids"):
+        del legacy[k]
+    for k in ("core", "confirmation", "split_of", "footprint"):
+        del legacy["current"][k]
+    old = tracker_from_dict(legacy)
+    assert old.current.id == t.id and len(old.current.core) == 0 and old.current.confirmation is None
+    assert old.min_updates == TargetTracker().min_updates and old._frame == 0
+
     for k in (tr, back):  # the ghost, seen once two frames ago, is forgotten by both
         k.update([], OVER)
         k.update([ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=3), "added")], OVER)
