@@ -25,6 +25,7 @@ import numpy as np
 
 from mission.config import RevisitConfig, dump_config, load_config
 from mission.errors import RevisitError
+from mission.flight_state import target_arrays
 from mission.kinematics import KinematicVehicle
 
 METHODS = ("revisit", "rd2", "rd3", "full")
@@ -99,14 +100,6 @@ def _cap_field(cap, *names):
         if hasattr(cap, n):
             return getattr(cap, n)
     raise RevisitError(f"simulated camera capture has none of {names}")
-
-
-def _target_arrays(t):
-    from planning.online import TargetArrays
-
-    if t is None:
-        return None
-    return TargetArrays(points=t.points, hull_vertices=t.hull_vertices, id=int(t.id), hull_faces=t.hull_faces)
 
 
 def _demo_bundle() -> Path:
@@ -256,7 +249,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         if feed is not None:
             feed.event(f"target {ev.target_id} explored ({ev.reason})", kind="decision")
         if planner is not None:
-            planner.set_target(_target_arrays(tracker.current))
+            planner.set_target(target_arrays(tracker.current))
 
     progress = Progress(TextColumn("[bold blue]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stops"),
                         TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, transient=False)
@@ -310,7 +303,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
                    "views": int(len(rots)), "clusters": len(clusters_all), "target": None if target is None else int(target.id),
                    "queue": len(tracker.queue), "flight_time_s": round(vehicle.time_s, 2)}
             if planner is not None:
-                events = planner.observe(sp.planned, _target_arrays(target))
+                events = planner.observe(sp.planned, target_arrays(target))
                 rec["nbv_ms"] = round(planner.step_times[-1] * 1000.0, 2)
                 rec["planned"] = sp.planned.to_record()
                 journal.record("view", **rec)

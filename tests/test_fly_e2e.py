@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission.controller import planner_states
+from mission.flight_state import planner_states
 from test_fly_e2e_support import (accepted_missions, check_result_folder, count_kind, harness, records, summary, tiny_config,
                                   tiny_scene, when)
 

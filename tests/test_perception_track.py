@@ -369,11 +369,11 @@ def test_an_excavation_grows_by_union_of_its_views(union):
 
 
 def test_an_excavation_survives_the_journal_round_trip():
-    """A resumed flight (``mission.controller.tracker_from_dict``) keeps an excavation's flag
+    """A resumed flight (``mission.flight_state.tracker_from_dict``) keeps an excavation's flag
     and the tracker's setting, so the pit keeps growing by union after a restart."""
     import json
 
-    from mission.controller import tracker_from_dict, tracker_to_dict
+    from mission.flight_state import tracker_from_dict, tracker_to_dict
 
     tr = TargetTracker(phi=0.3, min_updates=1, union_excavations=False)
     c = ChangeCluster(box_points([0, 0, -5], [20, 20, 0]), "removed", evidence={"excavation": True, "points": 400})
@@ -386,13 +386,13 @@ def test_an_excavation_survives_the_journal_round_trip():
 
 
 def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
-    """The journal round trip (``mission.controller.tracker_to_dict`` / ``tracker_from_dict``)
+    """The journal round trip (``mission.flight_state.tracker_to_dict`` / ``tracker_from_dict``)
     keeps the tracker's settings, each target's evidence core, confirmation, footprint and
     split, and the frame bookkeeping: after the same further frames, the resumed tracker holds
     the same targets as the one that never stopped."""
     import json
 
-    from mission.controller import tracker_from_dict, tracker_to_dict
+    from mission.flight_state import tracker_from_dict, tracker_to_dict
 
     tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2, stronger=1.5, refine_off_nadir_deg=30.0)
     roof = box_points([0, 0, 14], [10, 10, 15])
@@ -434,7 +434,7 @@ def test_the_journal_writes_each_version_of_a_target_once():
     """``journal_targets``: at every stop the controller journals the tracker; a target that
     did not change since is named by its digest, not written again, and ``resolve_targets``
     gives back the whole state."""
-    from mission.controller import journal_targets, resolve_targets, tracker_from_dict, tracker_to_dict
+    from mission.flight_state import journal_targets, resolve_targets, tracker_from_dict, tracker_to_dict
     from mission.errors import RevisitError
 
     tr = TargetTracker(phi=0.3, min_updates=1)
@@ -463,7 +463,7 @@ def test_the_journal_writes_the_growing_columns_once():
     grow; each ``planner_state`` record holds their new entries and ``planner_states`` gives
     back every state whole, also where a column changed inside (then it is rewritten from
     the first difference)."""
-    from mission.controller import journal_columns, planner_states
+    from mission.flight_state import journal_columns, planner_states
     from mission.errors import RevisitError
 
     def state(n, visited):
