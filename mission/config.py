@@ -119,6 +119,9 @@ class PerceptionConfig(StrictModel):
                                   "a new building standing clear of T1's buildings: the hull of its evidence, or the "
                                   "rectangle in the street grid of T1's walls around it that bounds it "
                                   "(perception.footprint; the hull where no grid is clear)")
+    roof_trim: bool = Field(True, description="at the end of a flight every capture votes on the feet of a new "
+                            "building's roof cells; edge cells whose feet captures show unmasked, and verified "
+                            "unchanged against T1, are trimmed off its hull (perception.confirm.trim_roof)")
     flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "
                                                         "area's evidence; an area its views refute is not reported")
     confirm_point_support: float = Field(0.33, gt=0, le=1, description="flight confirmation: an evidence point is "

@@ -38,7 +38,7 @@ def _target_to_dict(t, max_points: int = 1500) -> dict:
             "confirmation": None if t.confirmation is None else dict(t.confirmation),
             "split_of": None if t.split_of is None else int(t.split_of),
             "footprint": None if t.footprint is None else dict(t.footprint),
-            "excavation": bool(t.excavation)}
+            "trim": None if t.trim is None else dict(t.trim), "excavation": bool(t.excavation)}
 
 
 def tracker_to_dict(tracker) -> dict:
@@ -68,7 +68,7 @@ def tracker_from_dict(d: dict):
                       int(r["updates"]), list(r["history"]), int(r.get("support", 0)),
                       np.asarray(r.get("seen_from", []), float).reshape(-1, 3),
                       core=np.asarray(r.get("core", []), float).reshape(-1, 3), confirmation=r.get("confirmation"),
-                      split_of=r.get("split_of"), footprint=r.get("footprint"),
+                      split_of=r.get("split_of"), footprint=r.get("footprint"), trim=r.get("trim"),
                       excavation=bool(r.get("excavation", False)))
 
     defaults = TargetTracker()

@@ -599,39 +599,54 @@ def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarra
     return X
 
 
+class RoofCells:
+    """The plan cells (``cell_m``, grown by one) of roof points at one ``height``, and
+    whether a sight line crosses that roof: ``crossed(C, X)`` is true for the lines from a
+    camera at ``C (3,)`` to each of ``X (N, 3)`` below the roof that cross the plane
+    ``z = height`` inside the cells (or the camera stands no higher than the roof;
+    ``on_grid``: the cells on the world's grid of ``cell_m``, else from the points' corner). A
+    line through the roof would meet the building, so it cannot show what lies under it."""
+
+    def __init__(self, points: np.ndarray, cell_m: float = 1.0, height: float | None = None, on_grid: bool = False):
+        from scipy.ndimage import binary_dilation
+
+        points = np.asarray(points, float).reshape(-1, 3)
+        self.height = float(points[:, 2].mean()) if height is None else float(height)
+        self.cell_m = float(cell_m)
+        lo = points[:, :2].min(axis=0)
+        if on_grid:  # cells on the world's grid of cell_m (points at cell centres stay inside theirs)
+            lo = np.floor(lo / cell_m) * cell_m
+        self.lo = lo - 2 * cell_m
+        ij = np.floor((points[:, :2] - self.lo) / cell_m).astype(np.int64)
+        occ = np.zeros(tuple(ij.max(axis=0) + 3), bool)
+        occ[ij[:, 0], ij[:, 1]] = True
+        self.occ = binary_dilation(occ, np.ones((3, 3), bool))
+
+    def crossed(self, C: np.ndarray, X: np.ndarray) -> np.ndarray:
+        t = (C[2] - self.height) / np.maximum(C[2] - X[:, 2], 1e-6)
+        P = C[:2] + t[:, None] * (X[:, :2] - C[:2])
+        k = np.floor((P - self.lo) / self.cell_m).astype(np.int64)
+        inside = (k >= 0).all(axis=1) & (k[:, 0] < self.occ.shape[0]) & (k[:, 1] < self.occ.shape[1])
+        out = np.zeros(len(X), bool)
+        out[inside] = self.occ[k[inside, 0], k[inside, 1]]
+        return out | (C[2] <= self.height)
+
+
 def refuted_feet(points: np.ndarray, ground: GroundModel, views: list[ViewRecord], params, cell_m: float = 1.0) -> np.ndarray:
     """``(N,)`` bool: roof-plane ``points`` (all at one height) whose foot -- the same plan
     point ``params.roof_foot_m`` over the terrain -- at least ``params.min_view_support`` of
     ``views`` judge and fewer than ``params.roof_foot_support`` of those mask.
 
     A view judges a foot it shows (in front of T1) through open air: its sight line crosses
-    the roof plane outside the roof ``points`` (their plan cells of ``cell_m``, grown by one).
-    A sight line through the roof would meet the new building, so a view cannot tell a
-    roof's foot (hidden) from open ground; one through open air shows the foot of a point
-    a facade's mask pixels put in front of the facade (``roof_plane_points``): open ground,
-    unchanged, where a real roof's foot would show its building's base."""
-    from scipy.ndimage import binary_dilation
-
-    height = float(points[:, 2].mean())
-    lo = points[:, :2].min(axis=0) - 2 * cell_m
-    ij = np.floor((points[:, :2] - lo) / cell_m).astype(np.int64)
-    occ = np.zeros(tuple(ij.max(axis=0) + 3), bool)
-    occ[ij[:, 0], ij[:, 1]] = True
-    occ = binary_dilation(occ, np.ones((3, 3), bool))
+    the roof plane outside the roof ``points`` (``RoofCells``). A sight line through the
+    roof would meet the new building, so a view cannot tell a roof's foot (hidden) from
+    open ground; one through open air shows the foot of a point a facade's mask pixels put
+    in front of the facade (``roof_plane_points``): open ground, unchanged, where a real
+    roof's foot would show its building's base."""
+    roof = RoofCells(points, cell_m)
     feet = points.copy()
     feet[:, 2] = ground.height(points) + params.roof_foot_m
-
-    def through_roof(rec: ViewRecord) -> np.ndarray:
-        C = rec.pose.position
-        t = (C[2] - height) / np.maximum(C[2] - feet[:, 2], 1e-6)
-        X = C[:2] + t[:, None] * (feet[:, :2] - C[:2])
-        k = np.floor((X - lo) / cell_m).astype(np.int64)
-        inside = (k >= 0).all(axis=1) & (k[:, 0] < occ.shape[0]) & (k[:, 1] < occ.shape[1])
-        out = np.zeros(len(feet), bool)
-        out[inside] = occ[k[inside, 0], k[inside, 1]]
-        return out | (C[2] <= height)
-
-    v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=through_roof,
+    v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=lambda rec: roof.crossed(rec.pose.position, feet),
                             judged_only=params.judged_only)
     return (v >= min(params.min_view_support, len(views))) & (h < params.roof_foot_support * v)
 

@@ -162,13 +162,49 @@ class ChangePerception:
 
         core = target.core if len(target.core) else target.points
         if self._walls is None:  # built once, at the end of the flight
-            self._walls, self._plan = WallField.of(self.t1), BuildingPlan(self.t1)
+            self._walls = WallField.of(self.t1)
+        if self._plan is None:
+            self._plan = BuildingPlan(self.t1)
         if not applies(target.kind, self._plan.over(core), self._plan.over(target.points)):
             return None
         theta, strength = grid_orientation(self._walls, target.hull_vertices[:, :2].mean(axis=0), radius_m)
         if strength < min_strength:
             return None
         return rectangular_footprint(target.hull_vertices, theta), theta, strength
+
+    def trim_roofs(self, targets: list, params=None) -> list:
+        """``targets`` (``perception.track.Target``) with the roof cells of each new
+        building clear of T1's buildings that the flight's captures show to be open ground
+        trimmed off (``perception.confirm.trim_roof``; the other areas' new structure hides
+        what lies behind it), hull and volume recomputed and the trim recorded in
+        ``Target.trim``; the others, and an area nothing was trimmed from, as they are."""
+        from dataclasses import replace
+
+        from perception.confirm import RoofTrimParams, trim_roof
+        from perception.footprint import BuildingPlan, applies
+        from perception.track import convex_hull
+
+        params = params or RoofTrimParams(judged_only=self.params.judged_only, foot_m=self.params.roof_foot_m)
+        if self._plan is None:
+            self._plan = BuildingPlan(self.t1)
+        occ = area_occluders(targets)
+        out = []
+        for i, t in enumerate(targets):
+            core = t.core if len(t.core) else t.points
+            if not applies(t.kind, self._plan.over(core), self._plan.over(t.points)):
+                out.append(t)
+                continue
+            trim = trim_roof(t.points, self.ground, self.flight_views, self.K_s, self.scene,
+                             [o for a, o in occ if a != i], params)
+            if trim is None or not trim.trimmed:
+                out.append(t if trim is None else replace(t, trim=trim.as_dict()))
+                continue
+            pts = t.points[trim.keeps(t.points)]
+            V, F, vol = convex_hull(pts)
+            out.append(replace(t, points=pts, hull_vertices=V, hull_faces=F, volume=vol,
+                               core=t.core[trim.keeps(t.core)] if len(t.core) else t.core, trim=trim.as_dict(),
+                               history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
+        return out
 
     def building_changes(self, core: np.ndarray) -> list[ChangeCluster] | None:
         """A change area's evidence as one change per T1 building it involves
@@ -438,7 +474,7 @@ class ChangePerception:
         # commit the state only now (a failure above leaves it untouched)
         self.frames.append(_Frame(frame.view_id, feats, gray, reported, pose, refined, record, r1.label))
         if judged.any():  # a capture that compared nothing cannot vote
-            self.flight_views.append(FlightView.of(frame.view_id, pose, record.mask, judged))
+            self.flight_views.append(FlightView.of(frame.view_id, pose, record.mask, judged, consistent))
         if p.new_structure_occludes:
             self.occluders = remember_occluders(self.occluders, new_structure_occluders(clusters, p.min_roof_points))
         if len(self.frames) > self.history:

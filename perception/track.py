@@ -77,6 +77,8 @@ class Target:
     """the reported hull's footprint when it is not the evidence's hull: the rectangle in T1's
     street grid (``perception.footprint``: ``{'shape': 'rectangle', 'grid_deg', 'grid_strength',
     'hull_volume_m3'}``, the last the evidence hull's volume)"""
+    trim: dict | None = None
+    """the flight's trim of its roof (``perception.confirm.RoofTrim.as_dict``), once trimmed"""
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
@@ -94,6 +96,8 @@ class Target:
             out["split_of"] = int(self.split_of)
         if self.footprint is not None:
             out["footprint"] = dict(self.footprint)
+        if self.trim is not None:
+            out["roof_trim"] = dict(self.trim)
         return out
 
 
@@ -228,6 +232,8 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
         confirm = lambda ts: perception.confirm_targets(ts, params)  # noqa: E731
     out = final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
                         occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
+    if perception is not None and getattr(config, "roof_trim", False) and hasattr(perception, "trim_roofs"):
+        out = perception.trim_roofs(out)
     if perception is not None and getattr(config, "new_building_footprint", "hull") == "rectangle" \
             and hasattr(perception, "footprint_of"):
         out = [regular_footprint(t, perception.footprint_of(t)) for t in out]

@@ -404,22 +404,24 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     t.confirmation = {"voted": 10, "confirmed": 9, "views": 4, "share": 0.9, "kept": True}
     t.footprint = {"shape": "rectangle", "grid_deg": 12.5, "grid_strength": 0.9, "hull_volume_m3": 321.0}
     t.split_of = 7
+    t.trim = {"height_m": 12.0, "cells": 90, "voted": 80, "trimmed": 12, "area_m2": 12.0, "reverted": False}
     split = tr.split_ids(t.id, 2)
 
     back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
     assert (back.min_updates, back.tentative_frames, back.stronger, back.refine_off_nadir_deg) == (2, 2, 1.5, 30.0)
     r = back.current
     np.testing.assert_allclose(r.core, t.core, atol=1e-3)
-    assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7
+    assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7 and r.trim == t.trim
     assert back.split_ids(t.id, 2) == split  # the parts keep their ids when the result is written again
 
     legacy = json.loads(json.dumps(tracker_to_dict(tr)))  # a log written before these keys existed
     for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "frame", "seen", "split_ids"):
         del legacy[k]
-    for k in ("core", "confirmation", "split_of", "footprint"):
+    for k in ("core", "confirmation", "split_of", "footprint", "trim"):
         del legacy["current"][k]
     old = tracker_from_dict(legacy)
     assert old.current.id == t.id and len(old.current.core) == 0 and old.current.confirmation is None
+    assert old.current.trim is None
     assert old.min_updates == TargetTracker().min_updates and old._frame == 0
 
     for k in (tr, back):  # the ghost, seen once two frames ago, is forgotten by both
