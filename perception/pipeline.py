@@ -134,8 +134,9 @@ class ChangePerception:
         self.frames: list[_Frame] = []
         # new structure found so far (extract.Occluder): it hides T1 from later views too
         self.occluders: list[Occluder] = []
-        # every capture's mask and judged pixels, for the flight's confirmation of the
-        # change areas at the end (perception.confirm; 30 kB per capture)
+        # every capture's mask, judged and verified pixels, for the flight's confirmation
+        # of the change areas and the roof trim at the end (perception.confirm; 45 kB per
+        # capture at 400 x 300)
         self.flight_views: list[FlightView] = []
         # T1's walls and building plan for the footprint of new buildings (perception.footprint)
         self._walls = self._plan = None
