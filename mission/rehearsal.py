@@ -372,7 +372,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         from mission.report import write_report
 
         write_report(out, bundle, summary, plan_positions=plan_xy, home=home, track=track[:, 1:],
-                     stops=flown_stops, hulls=hulls)
+                     stops=flown_stops, hulls=hulls, properties=[t.properties() for t in targets])
     console.print(f"[green]done[/]: {views_flown} views, {length:.0f} m, {vehicle.time_s:.0f} s flight, "
                   f"{len(records)} changes -> {out}")
     return summary

@@ -239,7 +239,8 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
         stops = _view_records(src)
         prior = np.array([s["position_enu"] for s in stops if s.get("mode") == "prior"], float).reshape(-1, 3)
         home = np.asarray(source_summary.get("home_enu", track[0] if len(track) else [0.0, 0.0, 0.0]), float)
-        write_report(out, bundle, summary, plan_positions=prior, home=home, track=track, stops=stops, hulls=hulls)
+        write_report(out, bundle, summary, plan_positions=prior, home=home, track=track, stops=stops, hulls=hulls,
+                     properties=[t.properties() for t in targets])
     console.print(f"[green]replayed[/] {done} frames of {src} ({np.mean(frame_times) if frame_times else 0:.2f} s per frame): "
                   f"{len(records)} changes -> {out}")
     return summary

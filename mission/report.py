@@ -116,9 +116,31 @@ def change_figure(path: Path, index: int, vertices: np.ndarray, gt: list) -> str
     return near.id if near is not None else ""
 
 
+def change_checks(props: dict) -> str:
+    """One line of what the flight's checks made of a change, from its properties
+    (``perception.track.Target.properties``): kind, the confirmation's votes, the footprint,
+    the roof trim."""
+    out = [str(props.get("kind", "?"))]
+    c = props.get("confirmation")
+    if c:
+        out.append(f"confirmed by {c['confirmed']} of {c['voted']} voted points from {c['views']} captures "
+                   f"(share {c['share']:.2f})" if c.get("voted") else "no capture could vote on its evidence")
+    f = props.get("footprint")
+    if f and f.get("shape") == "rectangle":
+        out.append(f"footprint: rectangle in the street grid ({f['grid_deg']:.1f}°; evidence hull "
+                   f"{f['hull_volume_m3']:.0f} m³)")
+    t = props.get("roof_trim")
+    if t:
+        out.append(f"roof trimmed by the flight: {t['area_m2']:.0f} m² ({t['trimmed']} of {t['cells']} cells at "
+                   f"{t['height_m']:.1f} m)" if t.get("trimmed") else
+                   (f"roof trim reverted ({t['cells']} cells)" if t.get("reverted") else "roof trim: nothing to trim"))
+    return "; ".join(out)
+
+
 def write_report(out: Path, bundle, summary: dict, plan_positions: np.ndarray, home: np.ndarray, track: np.ndarray,
-                 stops: list[dict], hulls: list) -> Path:
-    """Write ``report/*.png`` and ``report.html`` into the result folder ``out``."""
+                 stops: list[dict], hulls: list, properties: list[dict] | None = None) -> Path:
+    """Write ``report/*.png`` and ``report.html`` into the result folder ``out``;
+    ``properties``: each change's (``change_checks``), or None."""
     out = Path(out)
     rdir = out / "report"
     rdir.mkdir(exist_ok=True)
@@ -129,9 +151,10 @@ def write_report(out: Path, bundle, summary: dict, plan_positions: np.ndarray, h
     for i, ((v, _), ch) in enumerate(zip(hulls, summary.get("changes", []))):
         p = rdir / f"change_{i + 1:03d}.png"
         gt_id = change_figure(p, i, v, bundle.changes)
+        checks = f"<br>{html.escape(change_checks(properties[i]))}" if properties and i < len(properties) else ""
         items.append(f"<li><b>{html.escape(ch['id'])}</b> volume {ch['volume_m3']:.0f} m³, centroid "
                      f"{', '.join(f'{c:.1f}' for c in ch['centroid_enu'])} (nearest ground truth: {html.escape(gt_id) or '-'})"
-                     f"<br><img src='report/{p.name}'></li>")
+                     f"{checks}<br><img src='report/{p.name}'></li>")
     ev = out / "evaluation.json"
     ev_html = ""
     if ev.is_file():

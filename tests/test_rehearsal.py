@@ -68,6 +68,10 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     added = [p for p in props if p["kind"] == "added"]
     assert added and all(p["footprint"]["shape"] == "rectangle" and abs(p["footprint"]["grid_deg"]) < 1.0
                          and p["volume_m3"] >= p["footprint"]["hull_volume_m3"] for p in added)
+    # the flight's roof trim looked at it (perception.confirm.trim_roof), and the report says what the checks did
+    assert all(p["roof_trim"]["cells"] >= 20 and not p["roof_trim"]["reverted"] for p in added)
+    page = (out / "report.html").read_text()
+    assert page.count("voted points from") == len(props) and "footprint: rectangle" in page and "roof trim" in page
     assert summary["planner"]["modes"]["explore"] >= 1
     assert summary["planner"]["prior_seen_fraction"] == 1.0
     ev = run_evaluate(out, root)
