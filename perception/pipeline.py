@@ -154,19 +154,27 @@ class ChangePerception:
         cores = [t.core if len(t.core) else t.points for t in chosen]
         return confirm_areas(cores, self.flight_views, self.K_s, self.scene, occ, params)
 
+    def stands_clear(self, target) -> bool:
+        """Whether ``target`` is new structure standing clear of T1's buildings
+        (``perception.footprint.applies``): the areas that get the rectangle footprint and
+        the roof trim."""
+        from perception.footprint import BuildingPlan, applies
+
+        if self._plan is None:  # built once, at the end of the flight
+            self._plan = BuildingPlan(self.t1)
+        core = target.core if len(target.core) else target.points
+        return applies(target.kind, self._plan.over(core), self._plan.over(target.points))
+
     def footprint_of(self, target, min_strength: float = 0.6, radius_m: float = 80.0):
         """The rectangle in T1's street grid that bounds ``target``'s hull
         (``perception.track.Target``; ``perception.footprint``) as ``(vertices (8, 3), theta,
         strength)``, or None where it does not apply: not new structure clear of T1's
         buildings, or no clear grid within ``radius_m`` (``strength < min_strength``)."""
-        from perception.footprint import BuildingPlan, WallField, applies, grid_orientation, rectangular_footprint
+        from perception.footprint import WallField, grid_orientation, rectangular_footprint
 
-        core = target.core if len(target.core) else target.points
         if self._walls is None:  # built once, at the end of the flight
             self._walls = WallField.of(self.t1)
-        if self._plan is None:
-            self._plan = BuildingPlan(self.t1)
-        if not applies(target.kind, self._plan.over(core), self._plan.over(target.points)):
+        if not self.stands_clear(target):
             return None
         theta, strength = grid_orientation(self._walls, target.hull_vertices[:, :2].mean(axis=0), radius_m)
         if strength < min_strength:
@@ -182,17 +190,13 @@ class ChangePerception:
         from dataclasses import replace
 
         from perception.confirm import RoofTrimParams, trim_roof
-        from perception.footprint import BuildingPlan, applies
         from perception.track import convex_hull
 
         params = params or RoofTrimParams(judged_only=self.params.judged_only, foot_m=self.params.roof_foot_m)
-        if self._plan is None:
-            self._plan = BuildingPlan(self.t1)
         occ = area_occluders(targets)
         out = []
         for i, t in enumerate(targets):
-            core = t.core if len(t.core) else t.points
-            if not applies(t.kind, self._plan.over(core), self._plan.over(t.points)):
+            if not self.stands_clear(t):
                 out.append(t)
                 continue
             trim = trim_roof(t.points, self.ground, self.flight_views, self.K_s, self.scene,
