@@ -364,8 +364,8 @@ def trim_roof(points: np.ndarray, ground, views: list[FlightView], K: np.ndarray
         return None
     height = float(np.median(tops[raised]))
     is_roof = raised & (tops >= height - params.roof_band_m)
-    roof_ij = cells[is_roof]
-    feet = np.column_stack([centres[is_roof], terrain[is_roof] + params.foot_m])
+    roof_ij, roof_xy = cells[is_roof], centres[is_roof]
+    feet = np.column_stack([roof_xy, terrain[is_roof] + params.foot_m])
     n_roof = len(roof_ij)
     alive = np.ones(n_roof, bool)
     voted_any = np.zeros(n_roof, bool)
@@ -373,18 +373,17 @@ def trim_roof(points: np.ndarray, ground, views: list[FlightView], K: np.ndarray
         live = np.flatnonzero(alive)
         if len(live) < params.min_cells:
             break
-        roof = RoofCells(np.column_stack([centres[is_roof][live], np.full(len(live), height)]), c, height, on_grid=True)
+        roof = RoofCells(np.column_stack([roof_xy[live], np.full(len(live), height)]), c, height, on_grid=True)
         votes, hits, verified = foot_votes(feet[live], roof, views, K, scene, occluders, params)
         voted = votes >= params.min_votes
         voted_any[live] |= voted
         refuted = voted & (hits < params.foot_support * votes) & (verified >= params.min_verified)
-        # refuted cells reachable from outside the roof through refuted cells
-        grid = np.zeros((shape[0] + 2, shape[1] + 2), np.int8)  # 0 outside, 1 roof, 2 refuted roof
-        grid[roof_ij[live, 0] + 1, roof_ij[live, 1] + 1] = 1
-        grid[roof_ij[live[refuted], 0] + 1, roof_ij[live[refuted], 1] + 1] = 2
-        labels, _ = ndimage.label(grid != 1)
-        outside = labels[0, 0]
-        peel = refuted & (labels[roof_ij[live, 0] + 1, roof_ij[live, 1] + 1] == outside)
+        # refuted cells reachable from outside the roof through refuted cells: the open
+        # (not standing roof) region that holds the padded grid's corner
+        standing = np.zeros((shape[0] + 2, shape[1] + 2), bool)
+        standing[roof_ij[live[~refuted], 0] + 1, roof_ij[live[~refuted], 1] + 1] = True
+        labels, _ = ndimage.label(~standing)
+        peel = refuted & (labels[roof_ij[live, 0] + 1, roof_ij[live, 1] + 1] == labels[0, 0])
         if not peel.any():
             break
         alive[live[peel]] = False
