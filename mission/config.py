@@ -100,7 +100,10 @@ class PerceptionConfig(StrictModel):
     merge_roofs: bool = Field(True, description="new roofs found as several groups whose mask extents overlap in plan "
                               "(by half the smaller) are one change")
     split_by_building: bool = Field(True, description="a change area that involves two or more T1 buildings "
-                                    "(neighbours sharing a wall) is reported as one change per building")
+                                    "(neighbours sharing a wall) is reported as one change per building, and new "
+                                    "structure in it that stands apart from them as a change of its own")
+    apart_excavations: bool = Field(True, description="an area that took in an excavation's clusters (the union branch "
+                                    "joins areas within 2 m) gives the pit back: both are reported")
     occlusion_check: bool = Field(True, description="a 'removed' area that the views which saw it saw through new "
                                                     "structure the flight found is not reported (an occlusion artefact)")
     roof_foot_check: bool = Field(True, description="a new roof's extent drops the points whose foot (the terrain "

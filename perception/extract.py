@@ -877,17 +877,35 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
     vol = hull_volume(full)
     if vol < params.min_change_volume_m3:
         return None
-    if t2_added >= 2 * max(t1_raised, 1) or (t2_added > 0 and t1_raised == 0):
-        kind = "added"
-    elif t1_raised >= 2 * max(t2_added, 1) or (t1_raised > 0 and t2_added == 0):
-        kind = "removed"
-    else:
-        kind = "mixed"
+    kind = change_kind(t1_raised, t2_added)
     evidence = {"t1_raised": t1_raised, "t2_added": t2_added, "t2_dug": int((Qs == 2).sum()),
                 "points": int(len(Q)), "completed": completed,
                 # an excavation: ground dug out, no old structure above the ground, nothing new
                 "excavation": excavation}
     return ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy())
+
+
+def change_kind(t1_raised: int, t2_added: int) -> str:
+    """'added' when triangulated T2 structure above T1 dominates (twice the raised T1
+    points), 'removed' when raised T1 structure without T2 support does, else 'mixed'."""
+    if t2_added >= 2 * max(t1_raised, 1) or (t2_added > 0 and t1_raised == 0):
+        return "added"
+    if t1_raised >= 2 * max(t2_added, 1) or (t1_raised > 0 and t2_added == 0):
+        return "removed"
+    return "mixed"
+
+
+def area_kind(core: np.ndarray, ground: GroundModel, buildings: BuildingObjects | None, params) -> str | None:
+    """The kind (``change_kind``) of a change area's evidence ``core (N, 3)`` read from the
+    geometry, as ``area_building_changes`` reads it (new structure: ``BuildingObjects.new_structure``;
+    T1 raised: the rest ``range_threshold_m`` over the terrain or under it); None without
+    T1 buildings or evidence."""
+    if buildings is None or buildings.tree is None or not len(core):
+        return None
+    core = np.asarray(core, np.float64)
+    new = buildings.new_structure(core, ground, params.range_threshold_m)
+    raised = np.abs(core[:, 2] - ground.height(core)) > params.range_threshold_m
+    return change_kind(int((raised & ~new).sum()), int(new.sum()))
 
 
 def area_building_changes(core: np.ndarray, ground: GroundModel, buildings: BuildingObjects | None,
@@ -907,9 +925,9 @@ def area_building_changes(core: np.ndarray, ground: GroundModel, buildings: Buil
     core = np.asarray(core, np.float64)
     Qs = buildings.new_structure(core, ground, params.range_threshold_m).astype(np.int8)
     completed = buildings.touching(_filled(core, Qs, ground, params)[0], new_structure=core[Qs == 1])
-    if len(completed) < 2:
+    if not completed:
         return None
-    parts = _building_parts(core, Qs, completed, buildings, ground, params, np.zeros((0, 3)))
+    parts = _building_parts(core, Qs, completed, buildings, ground, params, np.zeros((0, 3)), apart=True)
     if len(parts) < 2:
         return None
     out = [_change_cluster(Q, Qp, own, buildings, ground, params, np.zeros((0, 3))) for Q, Qp, own in parts]
@@ -918,21 +936,29 @@ def area_building_changes(core: np.ndarray, ground: GroundModel, buildings: Buil
 
 
 def _building_parts(Q: np.ndarray, Qs: np.ndarray, completed: list[int], buildings: BuildingObjects,
-                    ground: GroundModel, params, free_roof: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, list[int]]]:
+                    ground: GroundModel, params, free_roof: np.ndarray,
+                    apart: bool = False) -> list[tuple[np.ndarray, np.ndarray, list[int]]]:
     """``[(Q, Qs, completed), ...]``: a cluster that involves several T1 buildings as one
     change per building (``split_by_building``). A part keeps its building only when the
     completion rule (``BuildingObjects.touching``) still names it from the part's own
     points; a part it does not name -- a removal mask's spill across a shared wall onto
     the unchanged neighbour's roof edge -- stays with the largest named part, without its
-    building. No part named: the cluster as it was."""
+    building. No part named: the cluster as it was. With ``apart``, new structure standing
+    apart from the buildings (``split_by_building``'s ``new``) is a part of its own, completed
+    with the buildings the completion rule names from its own points, if any, that no other
+    part has."""
     from scipy.spatial import cKDTree
 
-    pieces = split_by_building(Q, buildings, completed, params.cluster_eps_m, params.min_cluster_points)
+    pieces = split_by_building(Q, buildings, completed, params.cluster_eps_m, params.min_cluster_points,
+                               new=(Qs == 1) if apart else None)
     if len(pieces) < 2:
         return [(Q, Qs, completed)]
-    named, loose = [], np.zeros(len(Q), bool)
+    named, loose, standing = [], np.zeros(len(Q), bool), []
     for sel, own in pieces:
         Qp, Qps = Q[sel], Qs[sel]
+        if not own:
+            standing.append(sel)
+            continue
         roof = free_roof
         if len(roof):
             d, _ = cKDTree(Qp).query(roof, k=1, distance_upper_bound=0.5)
@@ -947,11 +973,16 @@ def _building_parts(Q: np.ndarray, Qs: np.ndarray, completed: list[int], buildin
         return [(Q, Qs, completed)]
     big = int(np.argmax([sel.sum() for sel, _ in named]))
     named[big] = (named[big][0] | loose, named[big][1])
+    taken = {g for _, own in named for g in own}
+    for sel in standing:
+        hit = buildings.touching(_filled(Q[sel], Qs[sel], ground, params)[0], new_structure=Q[sel][Qs[sel] == 1])
+        named.append((sel, [g for g in hit if g not in taken]))
     return [(Q[sel], Qs[sel], own) for sel, own in named]
 
 
 def split_by_building(Q: np.ndarray, buildings: BuildingObjects, completed: list[int], eps_m: float,
-                      min_points: int, over_m: float = 1.0, contact_m: float = 2.0) -> list[tuple[np.ndarray, list[int]]]:
+                      min_points: int, over_m: float = 1.0, contact_m: float = 2.0,
+                      new: np.ndarray | None = None, min_touch: int = 5) -> list[tuple[np.ndarray, list[int]]]:
     """``[(selection (N,) bool, [building]), ...]``: a cluster ``Q (N, 3)`` that involves two
     or more T1 buildings (``completed``, step 4) as one change per building -- the bundle
     contract's ground truth is one volume per changed building, and neighbours in a
@@ -961,7 +992,15 @@ def split_by_building(Q: np.ndarray, buildings: BuildingObjects, completed: list
     pieces (DBSCAN ``eps_m`` in plan), to the building most of the piece's points touch
     (within ``contact_m``), else the nearest. A building with fewer than ``min_points``
     points joins the one with the most (a mask's spill onto a neighbour is not a change of
-    its own); one part left: ``[(all, completed)]``."""
+    its own); one part left: ``[(all, completed)]``.
+
+    With ``new`` (``(N,) bool``, the new structure among ``Q``; the end-of-flight cut,
+    ``area_building_changes``), a piece mostly of new structure that fewer than
+    ``min_touch`` of its points touch any building with, and of ``min_points`` or more,
+    is a change of its own, with no building (``[]``; its pieces found among the new
+    structure alone, in plan): new structure standing apart, such
+    as an annex built on the lot of a removed neighbour and tracked with it (the union
+    branch joins areas within 2 m), is not that neighbour's change."""
     from scipy.spatial import cKDTree
 
     D = np.full((len(Q), len(completed)), np.inf)
@@ -969,6 +1008,17 @@ def split_by_building(Q: np.ndarray, buildings: BuildingObjects, completed: list
         D[:, k], _ = cKDTree(buildings.points_of(g)[:, :2]).query(Q[:, :2], k=1)
     owner = np.argmin(D, axis=1)
     rest = np.flatnonzero(D.min(axis=1) > over_m)
+    apart: list[np.ndarray] = []  # pieces of new structure standing apart (with ``new``)
+    if new is not None and new[rest].any():
+        fresh = rest[new[rest]]
+        lab = _dbscan(np.column_stack([Q[fresh, :2], np.zeros(len(fresh))]), eps_m, 1)
+        for piece in np.unique(lab):
+            idx = fresh[lab == piece]
+            if len(idx) >= min_points and (D[idx] <= contact_m).sum(axis=0).max() < min_touch:
+                apart.append(idx)
+        if apart:
+            rest = np.setdiff1d(rest, np.concatenate(apart))
+            owner[np.concatenate(apart)] = -1
     if len(rest):
         flat = np.column_stack([Q[rest, :2], np.zeros(len(rest))])
         lab = _dbscan(flat, eps_m, 1)
@@ -976,15 +1026,20 @@ def split_by_building(Q: np.ndarray, buildings: BuildingObjects, completed: list
             idx = rest[lab == piece]
             touch = (D[idx] <= contact_m).sum(axis=0)
             owner[idx] = int(np.argmax(touch)) if touch.max() > 0 else int(np.argmin(D[idx].min(axis=0)))
-    count = np.bincount(owner, minlength=len(completed))
+    count = np.bincount(owner[owner >= 0], minlength=len(completed))
     big = int(np.argmax(count))
     for k in np.flatnonzero(count < min_points):
         owner[owner == k] = big
     keep = [k for k in range(len(completed)) if (owner == k).any()]
-    if len(keep) < 2:
+    if len(keep) + len(apart) < 2:
         return [(np.ones(len(Q), bool), list(completed))]
     small = [completed[k] for k in range(len(completed)) if count[k] < min_points]
-    return [(owner == k, [completed[k]] + (small if k == big else [])) for k in keep]
+    out = [(owner == k, [completed[k]] + (small if k == big else [])) for k in keep]
+    for idx in apart:
+        sel = np.zeros(len(Q), bool)
+        sel[idx] = True
+        out.append((sel, []))
+    return out
 
 
 def nearest_cluster(clusters: list[ChangeCluster], position: np.ndarray) -> int | None:

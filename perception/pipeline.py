@@ -29,7 +29,7 @@ from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
 from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat,
                               stereo_mask)
-from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes, area_kind,
                                area_occluders, extract_changes, new_structure_occluders, remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare, roof_sweep,
@@ -210,6 +210,10 @@ class ChangePerception:
                                core=t.core[trim.keeps(t.core)] if len(t.core) else t.core, trim=trim.as_dict(),
                                history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
         return out
+
+    def area_kind(self, core: np.ndarray) -> str | None:
+        """The kind of a change area's evidence, read from the geometry (``extract.area_kind``)."""
+        return area_kind(core, self.ground, self.buildings, self.params)
 
     def building_changes(self, core: np.ndarray) -> list[ChangeCluster] | None:
         """A change area's evidence as one change per T1 building it involves

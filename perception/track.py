@@ -221,6 +221,8 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     ``config.flight_confirmation``, confirmed by all its captures (``perception.confirm``:
     the end of a flight; mid-flight writes leave it out)."""
     targets = tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+    if getattr(config, "apart_excavations", False):
+        targets = apart_from_excavations(targets, kind_of=getattr(perception, "area_kind", None))
     if perception is not None and hasattr(perception, "building_changes"):
         targets = split_areas_by_building(targets, perception.building_changes, tracker)
     tracker.checked = targets
@@ -251,6 +253,62 @@ def regular_footprint(t: Target, box) -> Target:
     return replace(t, hull_vertices=V, hull_faces=F, volume=vol,
                    footprint={"shape": "rectangle", "grid_deg": round(float(np.degrees(box[1])), 2),
                               "grid_strength": round(float(box[2]), 3), "hull_volume_m3": round(float(t.volume), 1)})
+
+
+def apart_from_excavations(targets: list[Target], contained: float = 0.5, over_m: float = 1.0,
+                           min_points: int = 30, kind_of=None) -> list[Target]:
+    """The areas without the excavations they took in (not in the paper). The union branch
+    joins every cluster within 2 m of an area (``TargetTracker.gap_m``), so a new building
+    beside a building site takes in the site's clusters, and ``final_targets`` then drops the
+    excavation's own area as a second track of it (mostly inside the larger hull). Here an
+    area that is not an excavation and holds most (``contained``) of an excavation's area
+    (``Target.excavation``) gives up its points and evidence inside that area's plan (its
+    convex hull grown by ``over_m``, extruded) up to ``over_m`` over the excavation's top: the pit's rim, floor and
+    the fill down into it; what it keeps above (a neighbour's roof reaching over the plan)
+    stays. An area left with fewer than ``min_points`` points is dropped (it was the pit).
+    A 'mixed' area (the union of a pit's 'removed' clusters with 'added' ones) takes the kind
+    of what it keeps from ``kind_of`` (a callable: core -> kind or None, e.g.
+    ``ChangePerception.area_kind``), so a new building is 'added' again.
+    Measured: docs/perception.md, "An excavation beside a new building"."""
+    pits = [t for t in targets if t.excavation and len(t.points) >= 4]
+    if not pits:
+        return targets
+    out = []
+    for t in targets:
+        if t.excavation:
+            out.append(t)
+            continue
+        inside = [e for e in pits if containment(e.points, t.points) >= contained]
+        if not inside:
+            out.append(t)
+            continue
+        pts, core = t.points, t.core
+        for e in inside:
+            from scipy.spatial import ConvexHull, QhullError
+
+            xy = e.points[:, :2]
+            try:
+                xy = xy[ConvexHull(xy).vertices]
+            except (QhullError, ValueError):
+                continue
+            # the plan grown by ``over_m``: the area's copy of the pit's points differs from the pit's own
+            ring = over_m * np.c_[np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)]
+            xy = (xy[:, None, :] + ring[None]).reshape(-1, 2)
+            top = float(e.points[:, 2].max()) + over_m
+            low = min(float(pts[:, 2].min()), float(e.points[:, 2].min())) - 1.0
+            prism = np.concatenate([np.c_[xy, np.full(len(xy), top)], np.c_[xy, np.full(len(xy), low)]])
+            pts = pts[~_inside(pts, prism)]
+            if len(core):
+                core = core[~_inside(core, prism)]
+        if len(pts) < min_points:
+            continue
+        V, F, vol = convex_hull(pts)
+        kind = t.kind
+        if kind == "mixed" and kind_of is not None and len(core):
+            kind = kind_of(core) or kind
+        out.append(replace(t, points=pts, hull_vertices=V, hull_faces=F, volume=vol, core=core, kind=kind,
+                           history=t.history + [f"apart from excavation {[e.id for e in inside]}"]))
+    return out
 
 
 def split_areas_by_building(targets: list[Target], parts_of, tracker: "TargetTracker") -> list[Target]:

@@ -336,6 +336,80 @@ def test_a_tracked_area_over_two_neighbours_is_reported_as_one_change_each():
     assert same is t
 
 
+@pytest.mark.parametrize("apart", [True, False])
+def test_new_structure_standing_apart_from_a_removed_building_is_a_change_of_its_own(apart):
+    # a perimeter block: A (x -10..10) was removed and a new annex went up on the lot south
+    # of it, 3 m clear of A's wall (y = -10) and of every other building; the union branch
+    # tracked them as one area. The annex is not A's change: it is reported on its own,
+    # with no T1 building, and A's removal with A alone.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from perception_scenes import box_mesh
+
+    from perception.config import DetectionParams
+    from perception.extract import BuildingObjects, GroundModel, area_building_changes, area_kind
+
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (-50.0, 50.0, 10.0, 10.0, 9.0), (50.0, 50.0, 12.0, 12.0, 6.0)])
+    ground, buildings, params = GroundModel(t1), BuildingObjects(t1), DetectionParams(split_by_building=True)
+    g = np.mgrid[-9:9.1:1.0, -9:9.1:1.0].reshape(2, -1).T
+    roof_a = np.c_[g, np.full(len(g), 15.0)]  # T1's roof of A, seen gone
+    w = np.mgrid[-6:8.1:1.0, -25:-13.1:1.0].reshape(2, -1).T
+    annex = np.c_[w, np.full(len(w), 12.0)]  # the annex's roof, 12 m up
+    core = np.concatenate([roof_a, annex])
+    assert area_kind(roof_a, ground, buildings, params) == "removed" and area_kind(annex, ground, buildings, params) == "added"
+    if not apart:
+        # the same annex against A's wall (within 2 m) is A's: one change, as before
+        touching = annex + [0.0, 2.5, 0.0]
+        assert area_building_changes(np.concatenate([roof_a, touching]), ground, buildings, params) is None
+        return
+    parts = area_building_changes(core, ground, buildings, params)
+    assert parts is not None and len(parts) == 2
+    a, b = sorted(parts, key=lambda c: -c.points[:, 1].mean())
+    assert a.kind == "removed" and len(a.evidence["completed"]) == 1 and a.points[:, 1].min() > -10.5
+    assert b.kind == "added" and b.evidence["completed"] == [] and b.points[:, 1].max() < -12.5
+    assert b.points[:, 2].min() < 0.5  # filled down to the terrain
+    # a piece of new structure too small to be a change (under min_cluster_points) stays with A
+    few = annex[np.linalg.norm(annex[:, :2] - annex[:, :2].mean(0), axis=1) < 2.5]
+    assert len(few) < params.min_cluster_points
+    assert area_building_changes(np.concatenate([roof_a, few]), ground, buildings, params) is None
+
+
+def test_an_area_that_took_in_an_excavation_gives_the_pit_back():
+    """The union branch joined a pit's cluster to the new building beside it, and the pit's
+    own area then lies mostly inside that hull: ``final_targets`` would drop it as a second
+    track. ``apart_from_excavations`` takes the pit's plan out of the building's area, so
+    both are reported; an area that was only the pit is dropped, and one that holds no
+    excavation stays the same object."""
+    from perception.track import Target, apart_from_excavations, containment, final_targets
+
+    def target(points, tid, excavation=False, kind="added"):
+        V, F, vol = convex_hull(points)
+        return Target(points, V, F, kind, tid, vol, core=points.copy(), excavation=excavation)
+
+    pit = box_points([0, 0, -5], [20, 20, 0], seed=1)
+    house = box_points([24, 0, 0], [44, 20, 16], seed=2)
+    e = target(pit, 1, excavation=True, kind="removed")
+    joined = target(np.concatenate([house, pit + 0.3]), 2, kind="mixed")
+    twin = target(pit + [0.5, 0.5, 0.2], 3, kind="mixed")  # a second, non-excavation track of the pit
+    other = target(box_points([60, 60, 0], [70, 70, 10], seed=3), 4)
+    assert containment(e.points, joined.points) > 0.9
+    assert [t.id for t in final_targets([joined, e, other], 100.0)] == [2, 4]  # the pit was lost
+    out = apart_from_excavations([joined, e, twin, other])
+    assert [t.id for t in out] == [2, 1, 4]
+    b = out[0]
+    assert b.points[:, 0].min() > 19.5 and b.core[:, 0].min() > 19.5 and b.volume < 0.75 * joined.volume
+    assert b.points[:, 2].max() == pytest.approx(16.0, abs=0.01) and "apart from excavation [1]" in b.history[-1]
+    assert out[1] is e and out[2] is other
+    assert [t.id for t in final_targets(out, 100.0)] == [2, 1, 4]
+    # the 'mixed' area (a pit's 'removed' clusters joined to 'added' ones) takes the kind of
+    # what it keeps (ChangePerception.area_kind reads it from the geometry); others keep theirs
+    asked = []
+    kept = apart_from_excavations([joined, e, other], kind_of=lambda core: asked.append(len(core)) or "added")
+    assert kept[0].kind == "added" and asked == [len(b.core)] and kept[2].kind == "added"
+
+
 @pytest.mark.parametrize("union", [True, False])
 def test_an_excavation_grows_by_union_of_its_views(union):
     """A pit's clusters each reach part of its rim: two overlapping ones (IoU >= phi), the
