@@ -255,6 +255,11 @@ def face_points(tri: np.ndarray, spacing_m: float = 1.0) -> tuple[np.ndarray, np
     return np.concatenate([tri.reshape(-1, 3), tri.mean(axis=1), extra]), np.concatenate([np.repeat(faces, 3), faces, fi])
 
 
+ROOF_CUT_M = 1.5
+"""A new roof's extent from the masks loses its points within this of a T1 building the
+change does not involve (``BuildingObjects.over_others``; step 7)."""
+
+
 class BuildingObjects:
     """T1 buildings as separate objects: connected pieces of the building-labelled faces
     of each source object (``planning.priors.building_groups``, so the buildings of one
@@ -378,7 +383,25 @@ class BuildingObjects:
         return np.where(over, points[:, 2] > top + threshold_m,
                         points[:, 2] - ground.height(points) > threshold_m)
 
-    def over_others(self, points: np.ndarray, allowed: list[int], radius_m: float = 1.5) -> np.ndarray:
+    def against_wall(self, points: np.ndarray, reach_m: float, min_points: int = 5, below_m: float = 1.0) -> int | None:
+        """The one building that ``points (N, 3)`` (new structure) stand against: the most
+        of them, at least ``min_points`` and no tie, within ``reach_m`` of it in plan, and its
+        top no lower than theirs less ``below_m`` (a wall at least as tall as the new roof);
+        None otherwise."""
+        if self.tree is None or not len(points):
+            return None
+        points = np.asarray(points, np.float64)
+        d, idx = self._plan_tree().query(points[:, :2], k=1, distance_upper_bound=reach_m)
+        ok = np.isfinite(d)
+        if ok.sum() < min_points:
+            return None
+        g, n = np.unique(self.group[idx[ok]], return_counts=True)
+        best = int(g[np.argmax(n)])
+        if n.max() < min_points or (n == n.max()).sum() > 1:
+            return None
+        return best if self.points_of(best)[:, 2].max() >= points[:, 2].max() - below_m else None
+
+    def over_others(self, points: np.ndarray, allowed: list[int], radius_m: float = ROOF_CUT_M) -> np.ndarray:
         """``(N,) bool``: points whose plan position is within ``radius_m`` of a building
         not in ``allowed`` (over its roof or against its walls)."""
         if self.tree is None or not len(points):
@@ -976,6 +999,11 @@ def _building_parts(Q: np.ndarray, Qs: np.ndarray, completed: list[int], buildin
     taken = {g for _, own in named for g in own}
     for sel in standing:
         hit = buildings.touching(_filled(Q[sel], Qs[sel], ground, params)[0], new_structure=Q[sel][Qs[sel] == 1])
+        if not hit:
+            # an extension against a taller wall: its roof extent was cut ROOF_CUT_M from
+            # the building before the building was known to be involved
+            wall = buildings.against_wall(Q[sel], 2.0 + ROOF_CUT_M)
+            hit = [] if wall is None else [wall]
         named.append((sel, [g for g in hit if g not in taken]))
     return [(Q[sel], Qs[sel], own) for sel, own in named]
 

@@ -192,7 +192,10 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
     saw it saw through new structure the flight found (``hidden_by_new_structure``), and,
     with ``confirm`` (a callable: targets -> ``perception.confirm.Confirmation`` each, e.g.
     ``ChangePerception.confirm_targets``), without one whose evidence the flight's views
-    refute; each checked target gets its ``confirmation``. Order kept."""
+    refute; each checked target gets its ``confirmation``. A second track is also one whose
+    evidence (``Target.core``) lies mostly within 2 m of a larger one's (``shared_evidence``):
+    an area split off at the end (``split_areas_by_building``) and the area that tracked the
+    same annex on its own reach past each other's hulls. Order kept."""
     keep = [t for t in targets if t.volume >= min_volume_m3 and (min_width_m <= 0 or plan_width(t.hull_vertices) >= min_width_m)]
     if confirm is not None and keep:
         checked = confirm(keep)
@@ -207,9 +210,21 @@ def final_targets(targets: list[Target], min_volume_m3: float, contained: float 
     by_size = sorted(keep, key=lambda t: -t.volume)
     drop: set[int] = set()
     for i, t in enumerate(by_size):
-        if any(id(b) not in drop and containment(t.points, b.points) >= contained for b in by_size[:i]):
+        if any(id(b) not in drop and (containment(t.points, b.points) >= contained
+                                      or shared_evidence(t.core, b.core) >= contained) for b in by_size[:i]):
             drop.add(id(t))
     return [t for t in keep if id(t) not in drop]
+
+
+def shared_evidence(a: np.ndarray, b: np.ndarray, within_m: float = 2.0) -> float:
+    """Share of the evidence points ``a (N, 3)`` (``Target.core``) within ``within_m`` of
+    evidence ``b (M, 3)``; 0 when either has fewer than 4 points."""
+    from scipy.spatial import cKDTree
+
+    if len(a) < 4 or len(b) < 4:
+        return 0.0
+    d, _ = cKDTree(b).query(a, k=1, distance_upper_bound=within_m)
+    return float(np.isfinite(d).mean())
 
 
 def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[Target]:

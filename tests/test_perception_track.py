@@ -376,6 +376,71 @@ def test_new_structure_standing_apart_from_a_removed_building_is_a_change_of_its
     assert area_building_changes(np.concatenate([roof_a, few]), ground, buildings, params) is None
 
 
+@pytest.mark.parametrize("wall", ["taller", "lower"])
+def test_an_annex_cut_short_of_a_taller_wall_is_completed_with_that_building(wall):
+    # the annex of the test above, 2.5 m from a third building C to its south: its roof
+    # extent was cut 1.5 m from C (not known to be involved), so the completion rule does not
+    # name C (no point within 2 m). A wall at least as tall as the annex's roof is the
+    # building it extends; a lower one is a neighbour it was built beside.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from perception_scenes import box_mesh
+
+    from perception.config import DetectionParams
+    from perception.extract import BuildingObjects, GroundModel, area_building_changes
+
+    h = 18.0 if wall == "taller" else 9.0
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0), (1.0, -37.5, 20.0, 20.0, h), (50.0, 50.0, 12.0, 12.0, 6.0)])
+    ground, buildings, params = GroundModel(t1), BuildingObjects(t1), DetectionParams(split_by_building=True)
+    g = np.mgrid[-9:9.1:1.0, -9:9.1:1.0].reshape(2, -1).T
+    roof_a = np.c_[g, np.full(len(g), 15.0)]
+    w = np.mgrid[-6:8.1:1.0, -25:-13.1:1.0].reshape(2, -1).T
+    annex = np.c_[w, np.full(len(w), 12.0)]
+    parts = area_building_changes(np.concatenate([roof_a, annex]), ground, buildings, params)
+    assert parts is not None and len(parts) == 2
+    a, b = sorted(parts, key=lambda c: -c.points[:, 1].mean())
+    (own_a,) = a.evidence["completed"]
+    assert b.kind == "added" and own_a not in b.evidence["completed"]
+    c = buildings.against_wall(annex, 3.5)
+    if wall == "taller":
+        assert c is not None and b.evidence["completed"] == [c]
+        assert b.points[:, 1].min() < -47 and b.points[:, 2].max() == pytest.approx(h, abs=0.6)  # the whole of C
+        assert buildings.against_wall(annex, 2.0) is None  # nothing within the completion's 2 m
+    else:
+        assert c is None and b.evidence["completed"] == [] and b.points[:, 1].min() > -25.5
+
+
+def test_a_second_track_of_the_same_evidence_is_not_reported():
+    """An area split off at the end (an annex completed with its building) and the area that
+    tracked the same annex on its own: the lone track's hull reaches 3 m past the part's, so
+    it is not mostly inside it, but its evidence is the same roof (within 2 m): one change.
+    A neighbour whose evidence lies 6 m away stays; without the evidence test the lone track
+    stays too."""
+    from perception.track import Target, containment, final_targets, shared_evidence
+
+    def target(points, core, tid):
+        V, F, vol = convex_hull(points)
+        return Target(points, V, F, "added", tid, vol, core=core)
+
+    # the lone track's roof (x -18..-7, y -2..12); the part kept its inner cells (the extent
+    # was cut short of the wall) and took in the building east of it
+    g = np.mgrid[-18:-6.1:1.0, -2:12.1:1.0].reshape(2, -1).T
+    lone_roof = np.c_[g, np.full(len(g), 22.5)]
+    roof = lone_roof[(lone_roof[:, 0] >= -14) & (lone_roof[:, 1] >= 1) & (lone_roof[:, 1] <= 9)] - [0, 0, 0.5]
+    building = box_points([-6, -2, 0], [20, 12, 26], seed=4)
+    part = target(np.concatenate([roof, roof * [1, 1, 0], building]), roof, 1)
+    lone = target(np.concatenate([lone_roof, lone_roof * [1, 1, 0]]), lone_roof, 2)
+    g = np.mgrid[-18:-6.1:1.0, 15:22.1:1.0].reshape(2, -1).T
+    beside = np.c_[g, np.full(len(g), 22.0)]
+    neighbour = target(np.concatenate([beside, beside * [1, 1, 0]]), beside, 3)
+    assert containment(lone.points, part.points) < 0.5 and shared_evidence(lone.core, part.core) >= 0.5
+    assert shared_evidence(neighbour.core, part.core) == 0.0
+    assert [t.id for t in final_targets([part, lone, neighbour], 100.0)] == [1, 3]
+    assert [t.id for t in final_targets([part, target(lone.points, lone.points[:4], 2), neighbour], 100.0)] == [1, 2, 3]
+
+
 def test_an_area_that_took_in_an_excavation_gives_the_pit_back():
     """The union branch joined a pit's cluster to the new building beside it, and the pit's
     own area then lies mostly inside that hull: ``final_targets`` would drop it as a second
