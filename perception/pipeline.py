@@ -29,8 +29,9 @@ from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
 from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat,
                               stereo_mask)
-from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes, area_kind,
-                               area_occluders, extract_changes, new_structure_occluders, remember_occluders)
+from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
+                               area_kind, area_occluders, extract_changes, new_structure_occluders,
+                               remember_occluders)
 from perception.features import Features, make_matcher, to_gray
 from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare, roof_sweep,
                                 stereo_range_compare, two_view)

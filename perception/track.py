@@ -278,13 +278,15 @@ def apart_from_excavations(targets: list[Target], contained: float = 0.5, over_m
     excavation's own area as a second track of it (mostly inside the larger hull). Here an
     area that is not an excavation and holds most (``contained``) of an excavation's area
     (``Target.excavation``) gives up its points and evidence inside that area's plan (its
-    convex hull grown by ``over_m``, extruded) up to ``over_m`` over the excavation's top: the pit's rim, floor and
-    the fill down into it; what it keeps above (a neighbour's roof reaching over the plan)
-    stays. An area left with fewer than ``min_points`` points is dropped (it was the pit).
+    convex hull grown by ``over_m``, extruded) up to ``over_m`` over the excavation's top:
+    the pit's rim, floor and the fill down into it; what it keeps above (a neighbour's roof
+    reaching over the plan) stays. An area left with fewer than ``min_points`` points is dropped (it was the pit).
     A 'mixed' area (the union of a pit's 'removed' clusters with 'added' ones) takes the kind
     of what it keeps from ``kind_of`` (a callable: core -> kind or None, e.g.
     ``ChangePerception.area_kind``), so a new building is 'added' again.
-    Measured: docs/perception.md, "An excavation beside a new building"."""
+    Measured: docs/perception.md, "Neighbouring changes kept apart at the end of a flight"."""
+    from scipy.spatial import ConvexHull, QhullError
+
     pits = [t for t in targets if t.excavation and len(t.points) >= 4]
     if not pits:
         return targets
@@ -299,8 +301,6 @@ def apart_from_excavations(targets: list[Target], contained: float = 0.5, over_m
             continue
         pts, core = t.points, t.core
         for e in inside:
-            from scipy.spatial import ConvexHull, QhullError
-
             xy = e.points[:, :2]
             try:
                 xy = xy[ConvexHull(xy).vertices]
