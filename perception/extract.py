@@ -264,12 +264,13 @@ class BuildingObjects:
     """T1 buildings as separate objects: connected pieces of the building-labelled faces
     of each source object (``planning.priors.building_groups``, so the buildings of one
     merged mesh come apart), the parts of one building joined again by
-    ``building_units``; where one piece holds nearly all, no completion. A change
+    ``building_units``; in a merged mesh (``merged``) the pieces cut at their roofs
+    (``roof_segments``); where one piece holds nearly all, no completion. A change
     cluster that touches an object with enough of its points (``contact_m``,
     ``min_fraction``) is completed with it: the change volume of a raised, extended or
     removed building is the whole building."""
 
-    def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0):
+    def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0, merged_pieces: int = 3):
         from scipy.spatial import cKDTree
 
         from planning.config import LABEL_ID
@@ -278,6 +279,7 @@ class BuildingObjects:
         self.points = np.zeros((0, 3))
         self.group = np.zeros(0, np.int64)
         self.tree = None
+        self.merged = False
         if not len(sel):
             return
         tri = mesh.vertices[mesh.faces[sel]]
@@ -288,12 +290,27 @@ class BuildingObjects:
         key = np.concatenate([np.floor(pts / 0.5).astype(np.int64), grp[:, None]], axis=1)
         _, first = np.unique(key, axis=0, return_index=True)
         first = np.sort(first)
-        pts, grp = pts[first], grp[first]
+        pts, grp, fi = pts[first], grp[first], fi[first]
         # one object holding most building faces is a merged mesh, not a building
         _, counts = np.unique(grp, return_counts=True)
         if counts.max() > max(1, max_objects_fraction * len(grp)) and len(counts) < 3:
             return
-        self.points, self.group = pts, building_units(pts, grp)
+        # a merged mesh: most building pieces lie in objects of ``merged_pieces`` or more
+        # separate pieces (one mesh per label, per material or per tile, a reconstruction; a
+        # city model's objects hold one or two). Neighbours that share a wall are one
+        # connected piece there, cut at their roofs (``roof_segments``); else the parts of
+        # one building are joined
+        src = mesh.face_object[sel].astype(np.int64)
+        owner = np.unique(np.stack([src, obj], axis=1), axis=0)[:, 0]  # the object of each piece
+        per_object = np.bincount(owner - owner.min())
+        self.merged = bool(len(owner) and (per_object[owner - owner.min()] >= merged_pieces).mean() > 0.5)
+        self.points = pts
+        if self.merged:
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            nz = n[:, 2] / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+            self.group = roof_segments(pts, grp, nz[fi])
+        else:
+            self.group = building_units(pts, grp)
         self.tree = cKDTree(self.points)
 
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
@@ -486,6 +503,106 @@ def _dbscan(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     return np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points, print_progress=False))
+
+
+def roof_segments(points: np.ndarray, group: np.ndarray, normal_z: np.ndarray | None = None, cell_m: float = 2.0,
+                  step_m: float = 2.5, wall_m: float = 3.0, min_cells: int = 10) -> np.ndarray:
+    """``(N,)`` building id per point of a merged mesh's building pieces (``group``): each
+    piece cut into its roofs (not in the paper). On a ``cell_m`` plan grid, a cell whose
+    points on near-vertical faces (``normal_z (N,)``: the z of their faces' unit normals;
+    without it, all points) span more than ``wall_m`` in height holds a wall; the other
+    cells of a piece are roof (their top: the highest point not on a downward face), and
+    4-neighbour roof cells whose tops differ by at most ``step_m`` are one roof (a 45° roof
+    rises 2 m per 2 m cell; neighbours a storey apart step 3 m, and the wall between them
+    cuts them apart too; the cells are twice the 1 m spacing of the points, so every cell of
+    a roof holds some). Roofs under ``min_cells`` cells (40 m²: a stairwell, a chimney, a
+    dormer: structure on a roof) join the neighbouring roof they share the most cell edges
+    with; a wall cell takes the neighbouring roof whose top is nearest its own (the roof it
+    rises to). Two neighbours of one height with no wall between them stay one building: a
+    merged mesh tells them apart by nothing else. Ids are renumbered 0..B-1 in the order of
+    first appearance."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if not len(points):
+        return np.zeros(0, np.int64)
+    ij = np.floor(points[:, :2] / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    ny = int(ij[:, 1].max()) + 2  # a spare row: y + 1 never wraps into the next column
+    key = (group.astype(np.int64) * (int(ij[:, 0].max()) + 2) + ij[:, 0]) * ny + ij[:, 1]
+    cells, inv = np.unique(key, return_inverse=True)
+    inv = inv.reshape(-1)
+    n = len(cells)
+    if normal_z is None:
+        up = side = np.ones(len(points), bool)
+    else:
+        nz = np.asarray(normal_z, np.float64)
+        up, side = nz > -0.3, np.abs(nz) < 0.3  # not a floor's underside; a facade
+    top = np.full(n, -np.inf)
+    np.maximum.at(top, inv[up], points[up, 2])
+    hi, low = np.full(n, -np.inf), np.full(n, np.inf)
+    np.maximum.at(hi, inv[side], points[side, 2])
+    np.minimum.at(low, inv[side], points[side, 2])
+    if not np.isfinite(top).all():  # cells of downward faces only: their own highest point
+        anyz = np.full(n, -np.inf)
+        np.maximum.at(anyz, inv, points[:, 2])
+        top = np.where(np.isfinite(top), top, anyz)
+    wall = np.isfinite(hi) & (hi - low > wall_m)
+    pairs = []
+    for step in (1, ny):  # 4-neighbours in the same piece: y + 1 and x + 1
+        nb = np.searchsorted(cells, cells + step)
+        ok = nb < n
+        ok[ok] &= cells[nb[ok]] == cells[ok] + step
+        pairs.append(np.stack([np.flatnonzero(ok), nb[ok]], axis=1))
+    E = np.concatenate(pairs)
+    roofish = ~wall[E[:, 0]] & ~wall[E[:, 1]]
+    flat = E[roofish & (np.abs(top[E[:, 0]] - top[E[:, 1]]) <= step_m)]
+    graph = coo_matrix((np.ones(len(flat)), (flat[:, 0], flat[:, 1])), shape=(n, n))
+    _, roof = connected_components(graph, directed=False)
+    roof = np.where(wall, -1, roof)
+    both = np.concatenate([E, E[:, ::-1]])
+    # wall cells take the neighbouring roof nearest their top, a few cells deep
+    for _ in range(4):
+        todo = (roof[both[:, 0]] < 0) & (roof[both[:, 1]] >= 0)
+        if not todo.any():
+            break
+        a, b = both[todo, 0], both[todo, 1]
+        gap = np.abs(top[a] - top[b])
+        order = np.lexsort((gap, a))
+        a, b = a[order], b[order]
+        first = np.r_[True, a[1:] != a[:-1]]
+        roof[a[first]] = roof[b[first]]
+    left = roof < 0
+    roof[left] = roof.max() + 1 + np.arange(int(left.sum()))  # walls standing alone
+    # small roofs join the neighbour they share the most cell edges with, smallest first
+    for _ in range(8):
+        size = np.bincount(roof)
+        ra, rb = roof[both[:, 0]], roof[both[:, 1]]
+        sel = (ra != rb) & (size[ra] < min_cells)
+        if not sel.any():
+            break
+        u, cnt = np.unique(np.stack([ra[sel], rb[sel]], 1), axis=0, return_counts=True)
+        best: dict[int, tuple[int, int]] = {}
+        for (r, q), c in zip(u.tolist(), cnt.tolist()):
+            if r not in best or c > best[r][1] or (c == best[r][1] and size[q] > size[best[r][0]]):
+                best[r] = (q, c)
+        target = np.arange(len(size))
+        for r in sorted(best, key=lambda r: size[r]):
+            q = best[r][0]
+            while target[q] != q:
+                q = target[q]
+            if q != r:
+                target[r] = q
+        for r in range(len(target)):
+            q = r
+            while target[q] != q:
+                q = target[q]
+            target[r] = q
+        roof = target[roof]
+    _, first, out = np.unique(roof[inv], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[out.reshape(-1)]
 
 
 def building_units(points: np.ndarray, group: np.ndarray, slack_m: float = 1.0, contact_m: float = 0.6) -> np.ndarray:

@@ -277,6 +277,51 @@ def test_building_units_join_a_roof_and_its_walls_not_a_neighbour():
     assert sorted(np.unique(unit)) == [0, 1]
 
 
+@pytest.mark.parametrize("heights", [(15.0, 19.0), (15.0, 15.0)])
+def test_a_merged_mesh_comes_apart_at_its_roofs_and_walls(heights):
+    # a reconstruction's mesh (one object): two row neighbours share the wall x = 10 and its
+    # vertices, so their faces are one connected piece. Their roofs come apart at the step
+    # between them, or at the shared wall where they are of one height; a per-object export
+    # of the same buildings keeps its objects (not a merged mesh)
+    ha, hb = heights
+    t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, ha), (20.0, 0.0, 20.0, 20.0, hb), (-60.0, 60.0, 10.0, 10.0, 9.0),
+                   (60.0, -60.0, 10.0, 10.0, 9.0)])
+    own = BuildingObjects(t1)
+    assert not own.merged and len(np.unique(own.group)) == 4
+    t1.face_object = np.zeros_like(t1.face_object)
+    merged = BuildingObjects(t1)
+    assert merged.merged and len(np.unique(merged.group)) == 4
+    for x, h in ((0.0, ha), (20.0, hb)):  # each roof is one building, with the walls it rises to
+        (g,) = np.unique(merged.group[(np.abs(merged.points[:, 0] - x) < 8) & (np.abs(merged.points[:, 1]) < 8)])
+        pts = merged.points_of(g)
+        assert pts[:, 2].max() == pytest.approx(h, abs=0.01)
+        assert (np.abs(pts[:, 0] - (20.0 - x)) < 8).mean() < 0.02  # none of the neighbour's roof
+
+
+def test_roof_segments_keep_a_gabled_roof_and_its_stairwell_and_a_continuous_envelope():
+    from perception.extract import roof_segments
+
+    g = np.mgrid[-10:10.1:1.0, -10:10.1:1.0].reshape(2, -1).T
+    gable = np.c_[g, 20.0 - np.abs(g[:, 1])]  # 45°, eaves 10 m, ridge 20 m
+    seg = roof_segments(gable, np.zeros(len(gable), int), np.full(len(gable), 0.707))
+    assert len(np.unique(seg)) == 1
+    roof = np.c_[g, np.full(len(g), 15.0)]
+    s = np.mgrid[-1:1.1:1.0, -1:1.1:1.0].reshape(2, -1).T
+    stair = np.c_[s, np.full(len(s), 18.0)]  # 3 x 3 m, 3 m over the roof
+    walls = np.concatenate([np.c_[np.full(3, x), np.full(3, y), [15.5, 16.5, 17.5]] for x in (-1.0, 1.0) for y in (-1.0, 1.0)])
+    pts = np.concatenate([roof, stair, walls])
+    nz = np.r_[np.ones(len(roof) + len(stair)), np.zeros(len(walls))]
+    assert len(np.unique(roof_segments(pts, np.zeros(len(pts), int), nz))) == 1
+    # two neighbours of one height under one continuous envelope (no wall between them):
+    # one building, the rule's stated limit; a step of a storey between them: two
+    wide = np.mgrid[-10:30.1:1.0, -10:10.1:1.0].reshape(2, -1).T
+    flat = np.c_[wide, np.full(len(wide), 15.0)]
+    assert len(np.unique(roof_segments(flat, np.zeros(len(flat), int), np.ones(len(flat))))) == 1
+    step = flat + np.c_[np.zeros((len(flat), 2)), np.where(flat[:, 0] > 10, 3.0, 0.0)]
+    seg = roof_segments(step, np.zeros(len(step), int), np.ones(len(step)))
+    assert len(np.unique(seg)) == 2 and len(np.unique(seg[step[:, 0] < 9])) == 1
+
+
 @pytest.mark.parametrize("merged", [False, True])
 def test_an_extension_completes_its_building(merged):
     # A (20 x 20 x 8 m, roof and walls two objects) gets a 10 m annex on its east wall,
