@@ -291,6 +291,12 @@ def test_a_merged_mesh_comes_apart_at_its_roofs_and_walls(heights):
     t1.face_object = np.zeros_like(t1.face_object)
     merged = BuildingObjects(t1)
     assert merged.merged and len(np.unique(merged.group)) == 4
+    # a city model whose one object holds three rooftop units of a building stays per object
+    few = box_mesh([(0.0, 0.0, 20.0, 20.0, ha), (20.0, 0.0, 20.0, 20.0, hb), (-60.0, 60.0, 10.0, 10.0, 9.0),
+                    (60.0, -60.0, 10.0, 10.0, 9.0), (55.0, 55.0, 2.0, 2.0, 1.0), (58.0, 55.0, 2.0, 2.0, 1.0),
+                    (61.0, 55.0, 2.0, 2.0, 1.0)])
+    few.face_object = np.where(few.face_object >= 5, 5, few.face_object)
+    assert not BuildingObjects(few).merged
     for x, h in ((0.0, ha), (20.0, hb)):  # each roof is one building, with the walls it rises to
         (g,) = np.unique(merged.group[(np.abs(merged.points[:, 0] - x) < 8) & (np.abs(merged.points[:, 1]) < 8)])
         pts = merged.points_of(g)
