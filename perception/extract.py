@@ -582,23 +582,13 @@ def roof_segments(points: np.ndarray, group: np.ndarray, normal_z: np.ndarray | 
         if not sel.any():
             break
         u, cnt = np.unique(np.stack([ra[sel], rb[sel]], 1), axis=0, return_counts=True)
-        best: dict[int, tuple[int, int]] = {}
-        for (r, q), c in zip(u.tolist(), cnt.tolist()):
-            if r not in best or c > best[r][1] or (c == best[r][1] and size[q] > size[best[r][0]]):
-                best[r] = (q, c)
-        target = np.arange(len(size))
-        for r in sorted(best, key=lambda r: size[r]):
-            q = best[r][0]
-            while target[q] != q:
-                q = target[q]
-            if q != r:
-                target[r] = q
-        for r in range(len(target)):
-            q = r
-            while target[q] != q:
-                q = target[q]
-            target[r] = q
-        roof = target[roof]
+        # each small roof's partner: the most shared edges, then the larger roof
+        order = np.lexsort((-size[u[:, 1]], -cnt, u[:, 0]))
+        u = u[order]
+        first = np.r_[True, u[1:, 0] != u[:-1, 0]]
+        link = coo_matrix((np.ones(int(first.sum())), (u[first, 0], u[first, 1])), shape=(len(size),) * 2)
+        _, roof = np.unique(connected_components(link, directed=False)[1][roof], return_inverse=True)
+        roof = roof.reshape(-1)
     _, first, out = np.unique(roof[inv], return_index=True, return_inverse=True)
     rank = np.empty(len(first), np.int64)
     rank[np.argsort(first)] = np.arange(len(first))
