@@ -62,11 +62,13 @@ def scene_synth(
     size: float = typer.Option(600.0, "--size", help="side of the square site in metres"),
     changes: int = typer.Option(6, "--changes", help="number of ground-truth changes"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
+    relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
+    base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
 ) -> None:
     """Generate a synthetic textured, labelled city (T1, T2, ground-truth hulls)."""
     from mission.world.synth import synth_bundle
 
-    _run(synth_bundle, out, size=size, n_changes=changes, seed=seed)
+    _run(synth_bundle, out, size=size, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
 
 
 @scene_app.command("from-footprints")
@@ -75,11 +77,13 @@ def scene_from_footprints(
     out: Path = typer.Option(..., "--out", "-o", help="bundle folder to write"),
     changes: int = typer.Option(6, "--changes", help="number of ground-truth changes"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
+    relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
+    base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
 ) -> None:
     """Build a scene bundle from real building footprints."""
     from mission.world.synth import footprints_bundle
 
-    _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed)
+    _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
 
 
 @scene_app.command("blocks")
@@ -88,11 +92,13 @@ def scene_blocks(
     blocks: int = typer.Option(3, "--blocks", help="blocks per side (84 x 68 m each, 18 m streets)"),
     changes: int = typer.Option(5, "--changes", help="number of ground-truth changes"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
+    relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
+    base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
 ) -> None:
     """A city centre of perimeter blocks: neighbours share walls (footprints kept beside it)."""
     from mission.world.synth import blocks_bundle
 
-    _run(blocks_bundle, out, n_blocks=blocks, n_changes=changes, seed=seed)
+    _run(blocks_bundle, out, n_blocks=blocks, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
 
 
 @app.command()

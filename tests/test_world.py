@@ -159,6 +159,36 @@ def test_each_excavation_has_its_own_pit_and_hull(tmp_path):
         assert ground_below(b.t1, xy)[0] - ground_below(b.t2, xy)[0] > 3.0  # dug in T2
 
 
+def test_a_hillside_site_rises_and_its_buildings_stand_on_it(tmp_path):
+    # real city data is seldom flat or at the origin: --relief 30 --base-z 20
+    from scipy.spatial import cKDTree
+
+    from mission.world.synth import synth_bundle
+
+    root = synth_bundle(tmp_path / "hill", size=170.0, n_changes=5, seed=1, texture_px=64, quiet=True,
+                        relief_m=30.0, base_z=20.0)
+    m = yaml.safe_load((root / "scene.yaml").read_text())
+    assert m["synth"]["relief_m"] == 30.0 and m["synth"]["base_z_m"] == 20.0
+    b = load_bundle(root)
+    terr = b.t1.vertices[np.unique(b.t1.faces[b.t1.face_labels == LABEL_ID["terrain"]])]
+    assert terr[:, 2].min() > 15.0 and np.ptp(terr[:, 2]) > 10.0  # lifted, and a slope over 170 m
+    assert not any(LABEL_ID["water"] == lab for lab in np.unique(b.t1.face_labels))  # no river on a slope
+    ground = cKDTree(terr[:, :2])  # the terrain grid runs under the buildings too
+
+    def ground_at(xy):
+        _, i = ground.query(xy, k=4)
+        return float(terr[i, 2].mean())
+
+    for name in sorted({n for n in b.t1.object_names if n.startswith("building_") and n.endswith("_facade")})[:6]:
+        v = _object_vertices(b.t1, name)
+        g = ground_at(v[:, :2].mean(0))
+        assert v[:, 2].min() < g + 0.5 and v[:, 2].max() > g + 3.0  # walls reach down to the slope
+    for ch in b.changes:  # every ground-truth hull reaches the ground it stands on
+        assert ch.vertices[:, 2].min() < ground_at(ch.vertices[:, :2].mean(0)) + 1.0, ch.id
+    with pytest.raises(SceneError, match="relief"):
+        synth_bundle(tmp_path / "x", size=100.0, relief_m=-1.0)
+
+
 def test_bad_arguments_are_clear_errors(tmp_path):
     from mission.world.synth import footprints_bundle, synth_bundle
 

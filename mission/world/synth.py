@@ -170,6 +170,8 @@ class Layout:
     parking: list[np.ndarray] = field(default_factory=list)
     pits: list[np.ndarray] = field(default_factory=list)  # x0 y0 x1 y1 of each excavation (T2)
     pit_depth: float = 5.0
+    relief_m: float = 0.0  # rise of the hillside the site stands on (0: the gentle relief only)
+    base_z: float = 0.0  # height of the ground at the site's low side above the origin
 
     def river_y(self, x: np.ndarray) -> np.ndarray:
         y0, a, lam, _ = self.river
@@ -177,15 +179,33 @@ class Layout:
 
 
 class Terrain:
-    """Height ``z(x, y)``: a gentle relief minus the river bed (and the pits in T2)."""
+    """Height ``z(x, y)``: a gentle relief minus the river bed (and the pits in T2), on a
+    hillside rising ``layout.relief_m`` over the site (a smooth ramp and a hill), lifted by
+    ``layout.base_z`` (real city data: the ground is seldom flat, nor at the origin)."""
 
     def __init__(self, layout: Layout, rng: np.random.Generator):
         self.layout = layout
         self.relief = Field2(rng, (180.0, 420.0), waves=6)
         self.pits: list[np.ndarray] = []
+        if layout.relief_m > 0:  # drawn after the relief: a flat site's terrain is unchanged
+            a = rng.uniform(0, 2 * np.pi)
+            self._ramp_dir = np.array([math.cos(a), math.sin(a)])
+            self._hill_c = rng.uniform(-0.3, 0.3, 2) * layout.size
+            self._hill_r = layout.size * rng.uniform(0.2, 0.35)
+
+    def hillside(self, xy: np.ndarray) -> np.ndarray:
+        """``(N,)`` rise in [0, ~1] x ``relief_m``: 60 % a smoothstep ramp across the site,
+        40 % a round hill."""
+        lay = self.layout
+        if lay.relief_m <= 0:
+            return np.zeros(len(xy))
+        t = np.clip(xy @ self._ramp_dir / lay.size + 0.5, 0.0, 1.0)
+        ramp = t * t * (3 - 2 * t)
+        hill = np.exp(-((xy - self._hill_c) ** 2).sum(1) / (2 * self._hill_r ** 2))
+        return lay.relief_m * (0.6 * ramp + 0.4 * hill)
 
     def base(self, xy: np.ndarray) -> np.ndarray:
-        return 0.8 * self.relief(xy)
+        return 0.8 * self.relief(xy) + self.hillside(xy) + self.layout.base_z
 
     def river_depth(self, xy: np.ndarray) -> np.ndarray:
         lay = self.layout
@@ -1071,7 +1091,7 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
         "labels": {"from": "names", "ids": {0: "terrain", 1: "vegetation", 2: "water", 3: "bridge", 4: "vehicle", 5: "boat", 6: "building"}},
         "changes": entries,
         "synth": {"seed": seed, "size_m": float(lay.size), "t1_sun": {"azimuth_deg": T1_SUN[0], "elevation_deg": T1_SUN[1]},
-                  "gsd_m": 0.13, "texel_m": {"t1": 2 * tx.TILE_M / texture_px, "t2": tx.TILE_M / texture_px}},
+                  "gsd_m": 0.13, "relief_m": float(lay.relief_m), "base_z_m": float(lay.base_z), "texel_m": {"t1": 2 * tx.TILE_M / texture_px, "t2": tx.TILE_M / texture_px}},
     }
     (out / "scene.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
     return out
@@ -1084,10 +1104,21 @@ def _progress():
     return lambda s: con.print(f"[dim]synth:[/] {s}")
 
 
+def _check_ground(relief_m: float, base_z: float) -> None:
+    from planning.scene import SceneError
+
+    if not (0.0 <= relief_m <= 150.0):
+        raise SceneError(f"--relief must be between 0 and 150 m, got {relief_m}")
+    if not (-100.0 <= base_z <= 300.0):
+        raise SceneError(f"--base-z must be between -100 and 300 m, got {base_z}")
+
+
 def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int = 0, *, texture_px: int = 1024,
-                 name: str | None = None, quiet: bool = False) -> Path:
+                 name: str | None = None, quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
     """Generate a synthetic city of ``size`` x ``size`` m with ``n_changes`` ground-truth
-    changes into the scene bundle folder ``out``; returns ``out``."""
+    changes into the scene bundle folder ``out``; returns ``out``. ``relief_m``: the site
+    stands on a hillside rising that much (no river then); ``base_z``: the ground's height
+    above the origin on its low side."""
     from planning.scene import SceneError
 
     if not (60.0 <= size <= 3000.0):
@@ -1096,29 +1127,33 @@ def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int =
         raise SceneError(f"--changes must be between 0 and 40, got {n_changes}")
     if texture_px < 64 or texture_px & (texture_px - 1):
         raise SceneError(f"texture_px must be a power of two >= 64, got {texture_px}")
+    _check_ground(relief_m, base_z)
     rng = np.random.default_rng(seed)
-    lay = make_layout(size, rng)
+    lay = make_layout(size, rng, river=relief_m <= 0)
+    lay.relief_m, lay.base_z = float(relief_m), float(base_z)
     t2_buildings, changes = plan_changes(lay, n_changes, rng)
     return build_world(lay, t2_buildings, changes, Path(out), name or f"synth-{int(size)}m-s{seed}", seed, texture_px,
                        None if quiet else _progress())
 
 
 def footprints_bundle(footprints: Path, out: Path, n_changes: int = 6, seed: int = 0, *, texture_px: int = 1024,
-                      quiet: bool = False) -> Path:
+                      quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
     """A scene bundle around real building footprints (GeoJSON, or GPKG with pyogrio):
     buildings from the footprints (height from ``height`` / ``building:levels`` where
     given), open ground paved with trees and parked cars, changes as for ``synth_bundle``."""
     from mission.world.footprints import layout_from_footprints
 
+    _check_ground(relief_m, base_z)
     rng = np.random.default_rng(seed)
     lay, origin = layout_from_footprints(Path(footprints), rng)
+    lay.relief_m, lay.base_z = float(relief_m), float(base_z)
     t2_buildings, changes = plan_changes(lay, n_changes, rng)
     return build_world(lay, t2_buildings, changes, Path(out), Path(footprints).stem, seed, texture_px,
                        None if quiet else _progress(), origin=origin)
 
 
 def blocks_bundle(out: Path, n_blocks: int = 3, n_changes: int = 5, seed: int = 0, *, texture_px: int = 1024,
-                  quiet: bool = False) -> Path:
+                  quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
     """A scene bundle of perimeter blocks whose buildings share walls
     (``footprints.perimeter_blocks``), built as ``footprints_bundle`` builds one from real
     footprints; the footprints are kept beside it as ``footprints.geojson``."""
@@ -1132,7 +1167,8 @@ def blocks_bundle(out: Path, n_blocks: int = 3, n_changes: int = 5, seed: int = 
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / f"blocks-{n_blocks}x{n_blocks}.geojson"
         src.write_text(json.dumps(fc))
-        root = footprints_bundle(src, out, n_changes, seed, texture_px=texture_px, quiet=quiet)
+        root = footprints_bundle(src, out, n_changes, seed, texture_px=texture_px, quiet=quiet, relief_m=relief_m,
+                                 base_z=base_z)
         (Path(root) / "footprints.geojson").write_text(src.read_text())
     return root
 
