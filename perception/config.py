@@ -131,6 +131,17 @@ class DetectionParams:
     """a cluster with new structure takes the masks' extent at its roof height
     (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
     roof_reach_m: float = 12.0
+    vegetation_replaced: bool = True
+    """a new roof's extent also takes the pixels where T1 shows trees and the capture shows
+    something that is not green (``detect.vegetation_replaced``): a building put up on a
+    wooded lot stands about as high as the trees it replaced, so the dense check finds its
+    roof consistent with T1's canopy and masks none of it (measured on six added buildings
+    with 40-49 % of their footprint under T1 trees: hull recall 0.30-0.64, against 0.95-0.99
+    on open lots)"""
+    replaced_band_m: float = 3.0
+    """a replaced tree's pixel gives a roof point only where T1's canopy along its sight line
+    lies at most ``roof_clearance + replaced_band_m`` in front of or behind the roof plane
+    (the roof took the trees' place; a roof far over standing trees is the masks' business)"""
     merge_roofs: bool = True
     """groups with a roof extent that overlap in plan by half the smaller box are one
     change (``extract._merged_roofs``)"""

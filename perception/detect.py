@@ -159,6 +159,42 @@ def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, re
     return (geometry | extend) & ~dont_care
 
 
+def excess_green(rgb: np.ndarray, window: int = 5) -> np.ndarray:
+    """``(h, w) float32``: the excess-green index ``2g - r - b`` of the chromaticities
+    (``r = R / (R + G + B)``; Woebbecke et al. 1995), box-filtered over ``window`` pixels:
+    about 0 on grey (0.01-0.03 with a blue or green cast), negative on red, 0.1-0.25 on
+    the rehearsal world's foliage in sun or shade (its 10th percentile over captures: 0.11-0.15),
+    0.5 on the reconstruction's."""
+    f = np.asarray(rgb, np.float32) + 1.0
+    s = f.sum(axis=2)
+    exg = (2.0 * f[..., 1] - f[..., 0] - f[..., 2]) / s
+    return cv2.blur(exg, (window, window)) if window > 1 else exg
+
+
+def vegetation_replaced(capture_rgb: np.ndarray, t1_rgb: np.ndarray, t1_label: np.ndarray, vegetation_label: int,
+                        green_min: float = 0.04, grey_max: float = 0.06, open_px: int = 3,
+                        inconsistent: np.ndarray | None = None) -> np.ndarray:
+    """``(h, w) bool``: the pixels where the T1 render shows vegetation (``t1_label`` is
+    ``vegetation_label`` and its colour is green: excess green >= ``green_min``) and the
+    capture shows something that is not (<= ``grey_max``, between a grey roof's and foliage's), opened by ``open_px`` (specks
+    go). Not a change on its own -- trees are cut, shed their leaves and sway -- but where a
+    new roof's triangulated points stand, the roof may reach over it
+    (``perception.extract.roof_plane_points``). ``inconsistent (h, w) bool``: the pixels the
+    dense check found inconsistent with T1 are left out -- a roof as tall as the trees it
+    replaced sits where their canopy was (consistent, or no vote on a weak texture), while
+    the cleared ground beside it lies metres under it (inconsistent: the masks' business,
+    and not a roof). Arrays ``(h, w, 3)`` RGB, same size."""
+    veg = np.asarray(t1_label) == vegetation_label
+    if not veg.any():
+        return np.zeros(veg.shape, bool)
+    out = veg & (excess_green(t1_rgb) >= green_min) & (excess_green(capture_rgb) <= grey_max)
+    if inconsistent is not None:
+        out &= ~np.asarray(inconsistent, bool)
+    if open_px > 1 and out.any():
+        out = cv2.morphologyEx(out.astype(np.uint8), cv2.MORPH_OPEN, np.ones((open_px, open_px), np.uint8)) > 0
+    return out
+
+
 def hull_silhouettes(hulls: list[np.ndarray], K: np.ndarray, position: np.ndarray, rotation: np.ndarray,
                      shape: tuple[int, int]) -> np.ndarray:
     """``(h, w) bool`` image of the convex 3D bodies spanned by each ``(N, 3)`` point set:

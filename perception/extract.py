@@ -110,6 +110,13 @@ class ViewRecord:
     """new horizontal surface found by the roof sweep (``perception.geometry.roof_sweep``):
     new structure for the roof extent and the change's kind, not for naming the T1
     building it involves (a window correlation puts points at a facade's foot too)"""
+    replaced: np.ndarray | None = None
+    """``(h, w) bool`` T1 trees the capture no longer shows (``detect.vegetation_replaced``):
+    mask pixels for a new roof's extent only (``roof_plane_points``), or None"""
+
+    def roof_mask(self) -> np.ndarray:
+        """The pixels a new roof's extent may take: the mask, and the replaced trees."""
+        return self.mask if self.replaced is None else self.mask | self.replaced
 
 
 @dataclass
@@ -432,14 +439,15 @@ class BuildingObjects:
 
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
                      behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = (),
-                     ignore=None, judged_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     ignore=None, judged_only: bool = False, roof_masks: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
     points vote where T1 shows them (depth within 1.5 m + 1 %) and no new structure
     (``occluders``) stands between them and the camera, T2 points where they are not
     behind T1. Masks are dilated by ``tolerance_px`` (pose residuals). ``ignore``: a
     function of a view giving ``(N,)`` bool, the points that view does not vote on.
     ``judged_only``: a view votes only where it could tell a change (``ViewRecord.judged``:
-    a partner's image reaches the pixel); otherwise wherever it shows the point."""
+    a partner's image reaches the pixel); otherwise wherever it shows the point.
+    ``roof_masks``: a view's mask is ``ViewRecord.roof_mask`` (a new roof's extent)."""
     import cv2
 
     votes = np.zeros(len(points), np.int32)
@@ -464,13 +472,14 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
         if ignore is not None:
             seen &= ~ignore(rec)[idx]
         if judged_only and rec.judged is not None:
-            seen &= rec.judged[vi, ui]
+            judged = rec.judged if not (roof_masks and rec.replaced is not None) else rec.judged | rec.replaced
+            seen &= judged[vi, ui]
         for o, can in zip(occluders, hideable):
             c = np.flatnonzero(seen & can[idx])
             if len(c):
                 seen[c[o.hides(rec.pose.position, points[idx[c]])]] = False
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
-        m = rec.mask
+        m = rec.roof_mask() if roof_masks else rec.mask
         if tolerance_px:
             m = cv2.dilate(m.astype(np.uint8), np.ones((2 * tolerance_px + 1,) * 2, np.uint8)) > 0
         votes[idx] += 1
@@ -692,7 +701,8 @@ def _merge_groups(groups: list[np.ndarray], distance: float, overlap: float = 0.
 
 
 def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarray, reach_m: float,
-                      stride: int = 2, clearance_m: float = 2.5, carve_m: float = 1.5) -> np.ndarray:
+                      stride: int = 2, clearance_m: float = 2.5, carve_m: float = 1.5,
+                      replaced_band_m: float = 3.0) -> np.ndarray:
     """Mask pixels of ``views`` back-projected onto the horizontal plane ``z = height``
     (the top of a new or raised structure, from its triangulated roof points), where the
     plane lies at least ``clearance_m`` in front of T1 along the pixel's ray (not on an
@@ -705,16 +715,22 @@ def roof_plane_points(views: list[ViewRecord], height: float, near_xy: np.ndarra
     out = []
     tree = cKDTree(near_xy)
     for rec in views:
-        if not rec.mask.any():
+        pix = rec.roof_mask()
+        if not pix.any():
             continue
-        vv, uu = np.nonzero(rec.mask[::stride, ::stride])
+        vv, uu = np.nonzero(pix[::stride, ::stride])
         uu, vv = uu * stride, vv * stride
         rays = np.stack([(uu - rec.K[0, 2]) / rec.K[0, 0], (vv - rec.K[1, 2]) / rec.K[1, 1], np.ones(len(uu))], 1)
         d = rays @ rec.pose.rotation.T  # world direction per unit camera z
         ok = d[:, 2] < -1e-6
         t = np.where(ok, (height - rec.pose.position[2]) / np.where(ok, d[:, 2], -1.0), -1.0)
         depth = rec.depth[vv, uu]
-        ok &= (t > 0) & (t < np.where(np.isfinite(depth), depth, np.inf) - clearance_m)
+        depth = np.where(np.isfinite(depth), depth, np.inf)
+        if rec.replaced is None:
+            ok &= (t > 0) & (t < depth - clearance_m)
+        else:  # a roof may stand where T1 had trees about as tall as it (the trees are gone)
+            rep = rec.replaced[vv, uu] & ~rec.mask[vv, uu]
+            ok &= (t > 0) & np.where(rep, np.abs(t - depth) <= clearance_m + replaced_band_m, t < depth - clearance_m)
         X = rec.pose.position + t[ok, None] * d[ok]
         if len(X):
             dist, _ = tree.query(X[:, :2], k=1, distance_upper_bound=reach_m)
@@ -899,11 +915,11 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
             # the extent of a new roof from the masks, at its height (robust top)
             top = new_roof[new_roof[:, 2] >= np.percentile(new_roof[:, 2], 75)]
             R = roof_plane_points(views, float(np.median(top[:, 2])), top[:, :2], params.roof_reach_m, stride,
-                                  params.range_threshold_m)
+                                  params.range_threshold_m, replaced_band_m=params.replaced_band_m)
             if len(R):
                 R = R[_voxel_unique(R, np.zeros(len(R), np.int8), params.voxel_m)]
                 v, h = view_consistency(R, np.zeros(len(R), bool), views,
-                                        judged_only=params.judged_only)
+                                        judged_only=params.judged_only, roof_masks=True)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
                 if len(R) and params.roof_foot_check:
                     R = R[~refuted_feet(R, ground, views, params)]

@@ -27,8 +27,8 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
-from perception.detect import (appearance_mask, dont_care_mask, fuse, geometry_mask, hull_silhouettes, splat,
-                              stereo_mask)
+from perception.detect import (appearance_mask, dont_care_mask, excess_green, fuse, geometry_mask, hull_silhouettes,
+                              splat, stereo_mask, vegetation_replaced)
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
                                area_kind, area_occluders, extract_changes, new_structure_occluders,
                                remember_occluders)
@@ -290,6 +290,26 @@ class ChangePerception:
             judged |= ((z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).reshape(shape)
         return judged
 
+    def _vegetation_replaced(self, rgb: np.ndarray, r1, pose: Pose, shape: tuple[int, int],
+                             t1_rgb: np.ndarray | None, inconsistent: np.ndarray | None = None) -> np.ndarray | None:
+        """``(h, w) bool`` or None: the T1 trees this capture (``rgb``, full size) no longer
+        shows, where the dense check did not find it ``inconsistent`` with T1
+        (``detect.vegetation_replaced``, at the detection scale). T1 is rendered in colour
+        for it only when the capture has non-green pixels over T1 vegetation."""
+        p = self.params
+        if not p.vegetation_replaced or not p.roof_extent:
+            return None
+        veg = r1.label == LABEL_ID["vegetation"]
+        if veg.sum() < 16:
+            return None
+        small = cv2.resize(rgb, shape[::-1], interpolation=cv2.INTER_AREA)
+        if not (veg & (excess_green(small) <= 0.06)).any():
+            return None
+        if t1_rgb is None or t1_rgb.shape[:2] != shape:
+            t1_rgb = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale).rgb
+        out = vegetation_replaced(small, t1_rgb, r1.label, LABEL_ID["vegetation"], inconsistent=inconsistent)
+        return out if out.any() else None
+
     def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
         """``f(centre) -> (h, w) bool`` or None: the pixels whose T1 point the known new
         structure (``self.occluders`` near this view) hides from a camera at ``centre`` but
@@ -420,11 +440,12 @@ class ChangePerception:
             dont &= ~(splat(tall, shape, max(3, int(round(0.04 * shape[1])))) & (r1.label == LABEL_ID["vehicle"]))
         gmask, gstats = geometry_mask(votes, shape, p.ncc_threshold, dont, changed_uv=cuv)
         stats.update(gstats)
-        consistent = None
+        consistent = inconsistent = None
         if votes:  # verified by the dense check in some partner: not a change
             stack = np.stack(votes)
             best_ncc = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
             consistent = best_ncc >= p.ncc_threshold
+            inconsistent = np.isfinite(stack).any(axis=0) & ~consistent
         if stereo:
             smask = stereo_mask(stereo, p.range_threshold_m, p.stereo_sigma_px, dont, min_area_px=60)
             if consistent is not None:
@@ -466,9 +487,11 @@ class ChangePerception:
         # the mask); elsewhere -- no aligned pair, beyond the partners' footprints -- it
         # compared nothing (extract.view_consistency, judged_only)
         judged = self._judged(r1.depth, pose, partners, shape) | fused
+        replaced = self._vegetation_replaced(rgb, r1, pose, shape, rgb1 if mode == "full" or near is not None else None,
+                                             inconsistent)
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign,
                             np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label,
-                            judged, np.concatenate(swept) if swept else np.zeros((0, 3)))
+                            judged, np.concatenate(swept) if swept else np.zeros((0, 3)), replaced)
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]

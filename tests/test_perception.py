@@ -220,3 +220,38 @@ def test_pair_partners_come_from_further_back_when_the_latest_captures_cannot_pa
     assert [f.view_id for f in got] == [0]  # 2 m baselines are below min_baseline_m
     cp.frames = [SimpleNamespace(view_id=40, pose=Pose(np.array([-12.0, 0.0, 70.0]), R))] + near + [old]
     assert [f.view_id for f in cp._partners(Pose(np.array([0.0, 0.0, 70.0]), R))] == [0, 40]  # newest first
+
+
+def test_vegetation_replaced_marks_cleared_trees_not_standing_ones():
+    """T1 shows trees (green, labelled vegetation) across the image; the capture shows them
+    on the left, a grey roof in the middle and a red one on the right, with specks of grey
+    among the standing trees. Only the roofs over T1 trees are 'replaced'; grey ground T1
+    labels terrain is not, nor what the dense check found inconsistent with T1 (cleared
+    ground under the canopy); a T1 whose trees are not green (a winter reconstruction)
+    gives nothing."""
+    from perception.detect import excess_green, vegetation_replaced
+    from planning.config import LABEL_ID
+
+    veg = LABEL_ID["vegetation"]
+    h, w = 60, 90
+    rng = np.random.default_rng(0)
+    t1 = np.zeros((h, w, 3), np.uint8)
+    t1[...] = (60, 120, 45)  # foliage
+    t1 = np.clip(t1 + rng.integers(-15, 15, (h, w, 3)), 0, 255).astype(np.uint8)
+    label = np.full((h, w), veg, np.int8)
+    label[:, 80:] = LABEL_ID["terrain"]
+    cap = t1.copy()
+    cap[:, 30:55] = (120, 120, 125)  # grey roof
+    cap[:, 55:80] = (150, 70, 60)  # red roof
+    cap[:, 80:] = (110, 110, 110)  # T1 terrain, grey in both
+    cap[10, 10] = cap[40, 20] = (120, 120, 120)  # specks in the standing trees
+    assert excess_green(t1)[:, :30].min() > 0.2 and abs(excess_green(cap)[:, 40].mean()) < 0.03
+    out = vegetation_replaced(cap, t1, label, veg)
+    assert out[:, 32:78].mean() > 0.95  # both roofs
+    assert not out[:, :28].any() and not out[:, 82:].any()
+    inconsistent = np.zeros((h, w), bool)
+    inconsistent[:, 55:80] = True  # the dense check: that surface lies metres off T1's canopy
+    out = vegetation_replaced(cap, t1, label, veg, inconsistent=inconsistent)
+    assert out[:, 32:53].mean() > 0.95 and not out[:, 55:].any()
+    brown = np.full_like(t1, (110, 90, 70))
+    assert not vegetation_replaced(cap, brown, label, veg).any()

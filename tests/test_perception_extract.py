@@ -103,6 +103,31 @@ def test_a_new_roof_triangulated_in_two_patches_is_one_change(merge):
     assert out[0].evidence["t2_added"] >= len(patches)
 
 
+@pytest.mark.parametrize("replaced", [True, False])
+def test_a_new_roof_over_cleared_trees_takes_its_whole_extent(replaced):
+    """A 20 x 20 x 15 m building put up on a lot whose east half held 14 m trees in
+    T1: the roof stands as high as the canopy, so the dense check finds it consistent there
+    and the masks hold only the west half (open ground in T1), where its points were
+    triangulated. With the trees the captures no longer show (``ViewRecord.replaced``) the
+    change takes the whole roof; without, the west part only."""
+    from dataclasses import replace as dc_replace
+
+    t1 = box_mesh([(4.5, 0.0, 11.0, 20.0, 14.0, "vegetation")])  # x -1 .. 10
+    new = box_corners(0, 0, 20, 20, 15)
+    west = box_corners(-5.5, 0, 9, 20, 15)  # x -10 .. -1
+    partial = _roof_grid(-9, -2, -9, 9, 15.0)  # within roof_reach_m (12 m) of the east wall
+    views = _views(t1, _silhouette(west), t2_changed=partial)
+    if replaced:  # T1 shows trees where the capture shows the new roof
+        views = [dc_replace(v, replaced=(v.label == LABEL_ID["vegetation"]) & _silhouette(new)(v.pose)) for v in views]
+    out = extract_changes(views, GroundModel(t1), DetectionParams(min_cluster_points=10))
+    assert len(out) == 1 and out[0].kind == "added"
+    hi = out[0].points.max(0)
+    if replaced:
+        assert 8 < hi[0] < 12  # the east wall
+    else:
+        assert hi[0] < 0
+
+
 def test_roof_plane_skips_pixels_where_t1_is_at_that_height():
     t1 = box_mesh([(0.0, 0.0, 20.0, 20.0, 15.0)])  # an existing roof at 15 m
     views = _views(t1, _silhouette(box_corners(0, 0, 20, 20, 15)))
