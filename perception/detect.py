@@ -159,6 +159,10 @@ def fuse(geometry: np.ndarray, appearance: np.ndarray, dont_care: np.ndarray, re
     return (geometry | extend) & ~dont_care
 
 
+GREEN_MIN_EXG = 0.04  # T1 foliage is at least this green (the reconstruction's: 0.4-0.55)
+GREY_MAX_EXG = 0.06  # a capture pixel this little green is no foliage (grey roofs 0.01-0.03)
+
+
 def excess_green(rgb: np.ndarray, window: int = 5) -> np.ndarray:
     """``(h, w) float32``: the excess-green index ``2g - r - b`` of the chromaticities
     (``r = R / (R + G + B)``; Woebbecke et al. 1995), box-filtered over ``window`` pixels:
@@ -172,7 +176,7 @@ def excess_green(rgb: np.ndarray, window: int = 5) -> np.ndarray:
 
 
 def vegetation_replaced(capture_rgb: np.ndarray, t1_rgb: np.ndarray, t1_label: np.ndarray, vegetation_label: int,
-                        green_min: float = 0.04, grey_max: float = 0.06, open_px: int = 3,
+                        green_min: float = GREEN_MIN_EXG, grey_max: float = GREY_MAX_EXG, open_px: int = 3,
                         inconsistent: np.ndarray | None = None) -> np.ndarray:
     """``(h, w) bool``: the pixels where the T1 render shows vegetation (``t1_label`` is
     ``vegetation_label`` and its colour is green: excess green >= ``green_min``) and the

@@ -27,8 +27,8 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
-from perception.detect import (appearance_mask, dont_care_mask, excess_green, fuse, geometry_mask, hull_silhouettes,
-                              splat, stereo_mask, vegetation_replaced)
+from perception.detect import (GREY_MAX_EXG, appearance_mask, dont_care_mask, excess_green, fuse, geometry_mask,
+                              hull_silhouettes, splat, stereo_mask, vegetation_replaced)
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
                                area_kind, area_occluders, extract_changes, new_structure_occluders,
                                remember_occluders)
@@ -303,7 +303,10 @@ class ChangePerception:
         if veg.sum() < 16:
             return None
         small = cv2.resize(rgb, shape[::-1], interpolation=cv2.INTER_AREA)
-        if not (veg & (excess_green(small) <= 0.06)).any():
+        # the cue is a subset of these pixels, opened as they are here: none left, no render
+        # (on the demo's flight 134 of 273 captures render; without the opening, 224)
+        cand = (veg & (excess_green(small) <= GREY_MAX_EXG)).astype(np.uint8)
+        if not cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).any():
             return None
         if t1_rgb is None or t1_rgb.shape[:2] != shape:
             t1_rgb = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale).rgb
