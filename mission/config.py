@@ -97,8 +97,9 @@ class PerceptionConfig(StrictModel):
     refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "
                                                    "is not a change (0: off)")
     roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
-    vegetation_replaced: bool = Field(True, description="a new roof's extent also takes the pixels where T1 shows "
-                                      "trees and the capture shows nothing green (a building on a wooded lot)")
+    vegetation_replaced: bool = Field(False, description="opt-in: a new roof's extent also takes the pixels where T1 "
+                                      "shows trees and the capture shows nothing green (a building on a wooded lot); "
+                                      "docs/perception.md, 'A new building on a wooded lot'")
     merge_roofs: bool = Field(True, description="new roofs found as several groups whose mask extents overlap in plan "
                               "(by half the smaller) are one change")
     split_by_building: bool = Field(True, description="a change area that involves two or more T1 buildings "

@@ -131,8 +131,8 @@ class DetectionParams:
     """a cluster with new structure takes the masks' extent at its roof height
     (``extract.roof_plane_points``), within ``roof_reach_m`` of its roof points"""
     roof_reach_m: float = 12.0
-    vegetation_replaced: bool = True
-    """a new roof's extent also takes the pixels where T1 shows trees and the capture shows
+    vegetation_replaced: bool = False
+    """opt-in: a new roof's extent also takes the pixels where T1 shows trees and the capture shows
     something that is not green (``detect.vegetation_replaced``): a building put up on a
     wooded lot stands about as high as the trees it replaced, so the dense check finds its
     roof consistent with T1's canopy and masks none of it (measured on six added buildings
