@@ -100,6 +100,9 @@ class PerceptionConfig(StrictModel):
     vegetation_replaced: bool = Field(False, description="opt-in: a new roof's extent also takes the pixels where T1 "
                                       "shows trees and the capture shows nothing green (a building on a wooded lot); "
                                       "docs/perception.md, 'A new building on a wooded lot'")
+    replaced_band_m: float = Field(3.0, ge=0, description="with vegetation_replaced: a replaced tree's pixel gives a "
+                                   "roof point only where T1's canopy along its sight line lies within the roof "
+                                   "clearance plus this band of the roof plane")
     merge_roofs: bool = Field(True, description="new roofs found as several groups whose mask extents overlap in plan "
                               "(by half the smaller) are one change")
     split_by_building: bool = Field(True, description="a change area that involves two or more T1 buildings "
@@ -128,6 +131,8 @@ class PerceptionConfig(StrictModel):
     roof_trim: bool = Field(True, description="at the end of a flight every capture votes on the feet of a new "
                             "building's roof cells; edge cells whose feet captures show unmasked, and verified "
                             "unchanged against T1, are trimmed off its hull (perception.confirm.trim_roof)")
+    site_clip: bool = Field(True, description="each reported hull is cut to the site's plan (the convex hull of "
+                            "T1's vertices in x, y): nothing past the reconstruction's edge can be compared with T1")
     flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "
                                                         "area's evidence; an area its views refute is not reported")
     confirm_point_support: float = Field(0.33, gt=0, le=1, description="flight confirmation: an evidence point is "

@@ -114,6 +114,21 @@ def stereo_mask(pairs: list[tuple[np.ndarray, np.ndarray]], threshold_m: float, 
     return remove_small(fill_holes(changed), min_area_px)
 
 
+def dense_verdicts(ncc_votes: list[np.ndarray], shape: tuple[int, int],
+                   ncc_threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(voted, consistent, inconsistent)``, each ``(h, w) bool``, from per-partner NCC
+    images (NaN = no vote): a pixel some partner voted on is consistent with T1 when the
+    best vote reaches ``ncc_threshold``, inconsistent when every vote falls short."""
+    if not ncc_votes:
+        none = np.zeros(shape, bool)
+        return none, none.copy(), none.copy()
+    stack = np.stack(ncc_votes)
+    finite = np.isfinite(stack)
+    voted = finite.any(axis=0)
+    consistent = np.max(np.where(finite, stack, -np.inf), axis=0) >= ncc_threshold
+    return voted, consistent, voted & ~consistent
+
+
 def geometry_mask(ncc_votes: list[np.ndarray], shape: tuple[int, int], ncc_threshold: float, dont_care: np.ndarray,
                   changed_uv: np.ndarray | None = None, unchanged_uv: np.ndarray | None = None,
                   min_area_px: int = 60) -> tuple[np.ndarray, dict]:
@@ -124,13 +139,7 @@ def geometry_mask(ncc_votes: list[np.ndarray], shape: tuple[int, int], ncc_thres
     filling bridge textureless interiors; components under ``min_area_px`` are dropped.
     Sparse changed points (``changed_uv``, detection-scale pixels) add small discs."""
     h, w = shape
-    inconsistent = np.zeros(shape, bool)
-    voted = np.zeros(shape, bool)
-    if ncc_votes:
-        stack = np.stack(ncc_votes)
-        voted = np.isfinite(stack).any(axis=0)
-        best = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
-        inconsistent = voted & (best < ncc_threshold)
+    voted, _, inconsistent = dense_verdicts(ncc_votes, shape, ncc_threshold)
     k3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     m = cv2.morphologyEx(inconsistent.astype(np.uint8), cv2.MORPH_OPEN, k3)
     if changed_uv is not None and len(changed_uv):
@@ -177,7 +186,7 @@ def excess_green(rgb: np.ndarray, window: int = 5) -> np.ndarray:
 
 def vegetation_replaced(capture_rgb: np.ndarray, t1_rgb: np.ndarray, t1_label: np.ndarray, vegetation_label: int,
                         green_min: float = GREEN_MIN_EXG, grey_max: float = GREY_MAX_EXG, open_px: int = 3,
-                        inconsistent: np.ndarray | None = None) -> np.ndarray:
+                        inconsistent: np.ndarray | None = None, capture_exg: np.ndarray | None = None) -> np.ndarray:
     """``(h, w) bool``: the pixels where the T1 render shows vegetation (``t1_label`` is
     ``vegetation_label`` and its colour is green: excess green >= ``green_min``) and the
     capture shows something that is not (<= ``grey_max``, between a grey roof's and foliage's), opened by ``open_px`` (specks
@@ -187,11 +196,14 @@ def vegetation_replaced(capture_rgb: np.ndarray, t1_rgb: np.ndarray, t1_label: n
     dense check found inconsistent with T1 are left out -- a roof as tall as the trees it
     replaced sits where their canopy was (consistent, or no vote on a weak texture), while
     the cleared ground beside it lies metres under it (inconsistent: the masks' business,
-    and not a roof). Arrays ``(h, w, 3)`` RGB, same size."""
+    and not a roof). Arrays ``(h, w, 3)`` RGB, same size; ``capture_exg``: the capture's
+    ``excess_green``, when the caller has it already."""
     veg = np.asarray(t1_label) == vegetation_label
     if not veg.any():
         return np.zeros(veg.shape, bool)
-    out = veg & (excess_green(t1_rgb) >= green_min) & (excess_green(capture_rgb) <= grey_max)
+    if capture_exg is None:
+        capture_exg = excess_green(capture_rgb)
+    out = veg & (excess_green(t1_rgb) >= green_min) & (capture_exg <= grey_max)
     if inconsistent is not None:
         out &= ~np.asarray(inconsistent, bool)
     if open_px > 1 and out.any():

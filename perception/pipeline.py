@@ -27,8 +27,8 @@ import numpy as np
 
 from perception.config import DetectionParams
 from perception.confirm import Confirmation, ConfirmParams, FlightView, confirm_areas
-from perception.detect import (GREY_MAX_EXG, appearance_mask, dont_care_mask, excess_green, fuse, geometry_mask,
-                              hull_silhouettes, splat, stereo_mask, vegetation_replaced)
+from perception.detect import (GREY_MAX_EXG, appearance_mask, dense_verdicts, dont_care_mask, excess_green, fuse,
+                              geometry_mask, hull_silhouettes, splat, stereo_mask, vegetation_replaced)
 from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occluder, ViewRecord, area_building_changes,
                                area_kind, area_occluders, extract_changes, new_structure_occluders,
                                remember_occluders)
@@ -141,6 +141,7 @@ class ChangePerception:
         self.flight_views: list[FlightView] = []
         # T1's walls and building plan for the footprint of new buildings (perception.footprint)
         self._walls = self._plan = None
+        self._site = None  # T1's plan (perception.site), built at the end of the flight
         b = t1.bounds
         self._lo, self._hi = b[0], b[1]
 
@@ -210,6 +211,32 @@ class ChangePerception:
             out.append(replace(t, points=pts, hull_vertices=V, hull_faces=F, volume=vol,
                                core=t.core[trim.keeps(t.core)] if len(t.core) else t.core, trim=trim.as_dict(),
                                history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
+        return out
+
+    def clip_to_site(self, targets: list, min_volume_m3: float = 0.0) -> list:
+        """``targets`` (``perception.track.Target``) with each hull cut to the site's plan, the
+        convex hull of T1's vertices in x, y (``perception.site``; the cut recorded in
+        ``Target.site_clip``); one left with less than ``min_volume_m3`` inside is dropped."""
+        from dataclasses import replace
+
+        from perception.site import SitePlan, clip_to_plan
+
+        if self._site is None:
+            self._site = SitePlan.of_vertices(self.t1.vertices)
+        out = []
+        for t in targets:
+            outside = float(self._site.outside_m(t.hull_vertices).max()) if len(t.hull_vertices) else 0.0
+            if outside <= 0.01:
+                out.append(t)
+                continue
+            cut = clip_to_plan(t.hull_vertices, self._site)
+            if cut is None or cut[2] < min_volume_m3:
+                continue
+            V, F, vol = cut
+            out.append(replace(t, hull_vertices=V, hull_faces=F, volume=vol,
+                               site_clip={"outside_m": round(outside, 2), "volume_before_m3": round(float(t.volume), 1)},
+                               history=t.history + [f"hull cut to the site's plan: {outside:.1f} m outside, "
+                                                    f"{t.volume:.0f} -> {vol:.0f} m^3"]))
         return out
 
     def area_kind(self, core: np.ndarray) -> str | None:
@@ -305,12 +332,14 @@ class ChangePerception:
         small = cv2.resize(rgb, shape[::-1], interpolation=cv2.INTER_AREA)
         # the cue is a subset of these pixels, opened as they are here: none left, no render
         # (on the demo's flight 134 of 273 captures render; without the opening, 224)
-        cand = (veg & (excess_green(small) <= GREY_MAX_EXG)).astype(np.uint8)
+        exg = excess_green(small)
+        cand = (veg & (exg <= GREY_MAX_EXG)).astype(np.uint8)
         if not cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)).any():
             return None
         if t1_rgb is None or t1_rgb.shape[:2] != shape:
             t1_rgb = self.renderer.render(self.camera, pose.position, pose.rotation, scale=self.scale).rgb
-        out = vegetation_replaced(small, t1_rgb, r1.label, LABEL_ID["vegetation"], inconsistent=inconsistent)
+        out = vegetation_replaced(small, t1_rgb, r1.label, LABEL_ID["vegetation"], inconsistent=inconsistent,
+                                  capture_exg=exg)
         return out if out.any() else None
 
     def _hidden_by_new_structure(self, depth: np.ndarray, pose: Pose):
@@ -445,10 +474,7 @@ class ChangePerception:
         stats.update(gstats)
         consistent = inconsistent = None
         if votes:  # verified by the dense check in some partner: not a change
-            stack = np.stack(votes)
-            best_ncc = np.max(np.where(np.isfinite(stack), stack, -np.inf), axis=0)
-            consistent = best_ncc >= p.ncc_threshold
-            inconsistent = np.isfinite(stack).any(axis=0) & ~consistent
+            _, consistent, inconsistent = dense_verdicts(votes, shape, p.ncc_threshold)
         if stereo:
             smask = stereo_mask(stereo, p.range_threshold_m, p.stereo_sigma_px, dont, min_area_px=60)
             if consistent is not None:

@@ -82,6 +82,9 @@ class Target:
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
+    site_clip: dict | None = None
+    """the cut of the reported hull to the site's plan (``perception.site``), when it cut:
+    ``{'outside_m', 'volume_before_m3'}``"""
 
     @property
     def centroid(self) -> np.ndarray:
@@ -98,6 +101,8 @@ class Target:
             out["footprint"] = dict(self.footprint)
         if self.trim is not None:
             out["roof_trim"] = dict(self.trim)
+        if self.site_clip is not None:
+            out["site_clip"] = dict(self.site_clip)
         return out
 
 
@@ -254,6 +259,8 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     if perception is not None and getattr(config, "new_building_footprint", "hull") == "rectangle" \
             and hasattr(perception, "footprint_of"):
         out = [regular_footprint(t, perception.footprint_of(t)) for t in out]
+    if perception is not None and getattr(config, "site_clip", False) and hasattr(perception, "clip_to_site"):
+        out = perception.clip_to_site(out, min_volume_m3=config.min_change_volume_m3)
     return out
 
 
