@@ -183,12 +183,17 @@ class ChangePerception:
             return None
         return rectangular_footprint(target.hull_vertices, theta), theta, strength
 
-    def trim_roofs(self, targets: list, params=None) -> list:
+    def trim_roofs(self, targets: list, params=None, within_site: bool = False) -> list:
         """``targets`` (``perception.track.Target``) with the roof cells of each new
         building clear of T1's buildings that the flight's captures show to be open ground
         trimmed off (``perception.confirm.trim_roof``; the other areas' new structure hides
         what lies behind it), hull and volume recomputed and the trim recorded in
-        ``Target.trim``; the others, and an area nothing was trimmed from, as they are."""
+        ``Target.trim``; the others, and an area nothing was trimmed from, as they are.
+        ``within_site``: the points past the site's plan (``perception.site``) are left out
+        first. They are roof pixels back-projected where T1 has nothing: no capture can
+        verify their feet, so the trim never peels them, and the footprint rectangle drawn
+        next would reach out to them (the demo's added building, 7 m from the site's west
+        edge: IoU 0.626 -> 0.723 on the same frames)."""
         from dataclasses import replace
 
         from perception.confirm import RoofTrimParams, trim_roof
@@ -201,17 +206,33 @@ class ChangePerception:
             if not self.stands_clear(t):
                 out.append(t)
                 continue
-            trim = trim_roof(t.points, self.ground, self.flight_views, self.K_s, self.scene,
+            pts, core = t.points, t.core
+            if within_site:
+                pts = pts[self.site_plan().outside_m(pts) <= 0.0]
+                core = core[self.site_plan().outside_m(core) <= 0.0] if len(core) else core
+                if len(pts) < 4:
+                    out.append(t)
+                    continue
+            trim = trim_roof(pts, self.ground, self.flight_views, self.K_s, self.scene,
                              [o for a, o in occ if a != i], params)
             if trim is None or not trim.trimmed:
                 out.append(t if trim is None else replace(t, trim=trim.as_dict()))
                 continue
-            pts = t.points[trim.keeps(t.points)]
+            pts = pts[trim.keeps(pts)]
             V, F, vol = convex_hull(pts)
             out.append(replace(t, points=pts, hull_vertices=V, hull_faces=F, volume=vol,
-                               core=t.core[trim.keeps(t.core)] if len(t.core) else t.core, trim=trim.as_dict(),
+                               core=core[trim.keeps(core)] if len(core) else core, trim=trim.as_dict(),
                                history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
         return out
+
+    def site_plan(self):
+        """The site's plan (``perception.site.SitePlan``: the convex hull of T1's vertices
+        in x, y), built once."""
+        from perception.site import SitePlan
+
+        if self._site is None:
+            self._site = SitePlan.of_vertices(self.t1.vertices)
+        return self._site
 
     def clip_to_site(self, targets: list, min_volume_m3: float = 0.0) -> list:
         """``targets`` (``perception.track.Target``) with each hull cut to the site's plan, the
@@ -219,17 +240,15 @@ class ChangePerception:
         ``Target.site_clip``); one left with less than ``min_volume_m3`` inside is dropped."""
         from dataclasses import replace
 
-        from perception.site import SitePlan, clip_to_plan
+        from perception.site import clip_to_plan
 
-        if self._site is None:
-            self._site = SitePlan.of_vertices(self.t1.vertices)
         out = []
         for t in targets:
-            outside = float(self._site.outside_m(t.hull_vertices).max()) if len(t.hull_vertices) else 0.0
+            outside = float(self.site_plan().outside_m(t.hull_vertices).max()) if len(t.hull_vertices) else 0.0
             if outside <= 0.01:
                 out.append(t)
                 continue
-            cut = clip_to_plan(t.hull_vertices, self._site)
+            cut = clip_to_plan(t.hull_vertices, self.site_plan())
             if cut is None or cut[2] < min_volume_m3:
                 continue
             V, F, vol = cut

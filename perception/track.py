@@ -255,7 +255,7 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     out = final_targets(targets, config.min_change_volume_m3, min_width_m=getattr(config, "min_change_width_m", 0.0),
                         occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
     if perception is not None and getattr(config, "roof_trim", False) and hasattr(perception, "trim_roofs"):
-        out = perception.trim_roofs(out)
+        out = perception.trim_roofs(out, within_site=bool(getattr(config, "site_clip", False)))
     if perception is not None and getattr(config, "new_building_footprint", "hull") == "rectangle" \
             and hasattr(perception, "footprint_of"):
         out = [regular_footprint(t, perception.footprint_of(t)) for t in out]

@@ -142,3 +142,31 @@ def test_the_flight_reports_the_trimmed_hull_of_a_new_building_only():
     assert out_added.hull_vertices[:, 0].min() > -13.5 and out_added.points[:, 0].min() > -13.5
     assert out_added.volume < 0.85 * vol and len(out_added.core) < len(pts)
     assert out_added.properties()["roof_trim"] == out_added.trim and "roof trimmed" in out_added.history[-1]
+
+
+def test_roof_points_past_the_site_are_left_out_before_the_trim():
+    """A new building 13 m from the site's west edge (T1 ends at x = -23): the roof points
+    the extraction put past the edge (nothing there to compare with: no capture verifies
+    them) are left out with ``within_site``, so the hull ends where the trim leaves the
+    roof; without it they stand and the hull runs past the edge."""
+    from perception.pipeline import ChangePerception
+    from perception.track import Target, convex_hull
+
+    t1 = box_mesh([], size=46.0)
+    perception = ChangePerception(t1, CAM)
+    Ks, shape = perception.K_s, (perception.cam_s.height, perception.cam_s.width)
+
+    def verified(pose):  # the dense check verifies open ground only where T1 has some
+        depth = perception.renderer.render(CAM, pose.position, pose.rotation, scale=perception.scale).depth
+        return ~_silhouette(pose, K=Ks, shape=shape) & np.isfinite(depth)
+
+    _, _, views = _flight(masked=lambda pose: _silhouette(pose, K=Ks, shape=shape), verified=verified)
+    perception.flight_views = views
+    pts = np.vstack([_columns(-10, 10, -8, 8, 15.0), _columns(-28, -10, -8, 8, 15.0)])
+    V, F, vol = convex_hull(pts)
+    added = Target(pts, V, F, kind="added", id=3, volume=vol, core=pts)
+    (inside,) = perception.trim_roofs([added], within_site=True)
+    (plain,) = perception.trim_roofs([added], within_site=False)
+    assert inside.points[:, 0].min() > -13.5 and inside.hull_vertices[:, 0].min() > -13.5
+    assert plain.points[:, 0].min() < -27.0  # the cells past the edge are never refuted
+    assert inside.volume < 0.8 * plain.volume

@@ -250,6 +250,27 @@ def test_perimeter_blocks_share_walls_and_build_a_bundle(tmp_path):
     assert len(b.changes) == 2 and (out / "footprints.geojson").is_file()
 
 
+@pytest.mark.parametrize("seed", [34, 37, 40])
+def test_an_extension_is_never_built_into_a_removed_neighbours_lot(tmp_path, seed):
+    """Perimeter blocks of seeds that did so (the annex filled the old volume the removal's
+    ground truth holds): every annex stays clear of the removed buildings' footprints."""
+    import shapely.geometry as sg
+
+    from mission.world.footprints import layout_from_footprints, perimeter_blocks
+    from mission.world.synth import plan_changes
+
+    src = tmp_path / "b.geojson"
+    src.write_text(json.dumps(perimeter_blocks(3, np.random.default_rng(seed))))
+    rng = np.random.default_rng(seed)
+    lay, _ = layout_from_footprints(src, rng)
+    t1 = {b.id: b for b in lay.buildings}
+    t2, changes = plan_changes(lay, 6, rng)
+    removed = [sg.Polygon(t1[c.building].footprint) for c in changes if c.what == "removed"]
+    annexes = [sg.Polygon(b.annex) for b in t2 if b.annex is not None]
+    assert removed and len(changes) == 6
+    assert all(a.intersection(r).area < 0.5 for a in annexes for r in removed)
+
+
 def test_layout_has_low_and_high_buildings_and_varied_roofs():
     from mission.world.synth import make_layout
 

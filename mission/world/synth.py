@@ -445,6 +445,7 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
     t2 = [replace(b) for b in lay.buildings]
     changes: list[Change] = []
     used: set[int] = set()
+    gone: list[Building] = []  # T1 buildings removed so far
     free_lots = [i for i, (lot, kind) in enumerate(lay.lots) if kind in ("vacant", "paved", "park", "parking")
                  and min(lot[2] - lot[0], lot[3] - lot[1]) >= 22]
     rng.shuffle(free_lots)
@@ -500,9 +501,12 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
                 continue
             what = "removed"
         if what == "extended":
-            b = pick(lambda b: b.annex is None and _annex_for(b, t2, lay) is not None)
+            # a removed neighbour's lot blocks an annex as the building did: one built into
+            # it would fill the old volume the removal's ground truth holds (12 of 38
+            # annexes over seeds 30-49, most of them in perimeter blocks, undetectable)
+            b = pick(lambda b: b.annex is None and _annex_for(b, t2 + gone, lay) is not None)
             if b is not None:
-                b.annex = _annex_for(b, t2, lay)
+                b.annex = _annex_for(b, t2 + gone, lay)
                 b.annex_storeys = max(2, b.storeys - int(rng.integers(0, 3))) if b.roof == "flat" else max(2, b.storeys)
                 changes.append(Change(cid, "modified", "extended", b.id))
                 continue
@@ -512,6 +516,7 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
             if b is None:
                 continue
             t2 = [x for x in t2 if x.id != b.id]
+            gone.append(b)
             changes.append(Change(cid, "removed", "removed", b.id))
     # keep the extension clear: drop trees and neighbours' overlap is avoided by the lot setbacks
     for b in t2:
