@@ -85,6 +85,13 @@ class PerceptionConfig(StrictModel):
                                "with (the newest that overlap it)")
     min_inliers: int = Field(30, ge=8, description="geometric cue: essential-matrix inliers (and triangulated "
                              "points) a pair of captures needs (60 until 2026-12-21)")
+    align_on_unchanged: bool = Field(True, description="geometric cue: a pair whose view a change dominates (few "
+                                     "of its points fit T1) is aligned on its unchanged part, when the points off "
+                                     "T1 lie on one side of it (new structure in front, or structure gone behind)")
+    change_min_fit: float = Field(0.15, gt=0, le=1, description="with align_on_unchanged: the least fraction of a "
+                                  "pair's points that must fit T1")
+    change_one_sided: float = Field(0.8, gt=0.5, le=1, description="with align_on_unchanged: the least share of "
+                                    "the points off T1 that lie more than 3 m on one side of it")
     min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
     cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")

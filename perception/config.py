@@ -53,6 +53,15 @@ class DetectionParams:
     icp_min_fit_fraction: float = 0.6
     """alignment accepted when this fraction of all points lies within icp_fit_m of T1
     (perception-notes: >= 85 % of unchanged points; changed points are part of 'all')"""
+    align_on_unchanged: bool = True
+    """a pair whose view a change dominates is aligned on its unchanged part
+    (``geometry.two_view``'s ``change_min_fit``: at least ``change_min_fit`` of its points
+    fit T1, and those off T1 lie on one side of it); docs/perception.md, 'Views dominated by
+    a change'"""
+    change_min_fit: float = 0.15
+    """with ``align_on_unchanged``: the least fraction of a pair's points that must fit T1"""
+    change_one_sided: float = 0.8
+    """with ``align_on_unchanged``: the least share of the points off T1 on one side of it"""
     range_threshold_m: float = 2.5
     """ray-range comparison: |range(T1) - range(T2)| above this is a change"""
     vehicle_tall_m: float = 6.0

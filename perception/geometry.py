@@ -145,6 +145,32 @@ def ray_correspondences(scene, centre: np.ndarray, points: np.ndarray) -> tuple[
     return q, n, hit
 
 
+def fit_residuals(scene, S: Similarity, local_points: np.ndarray,
+                  local_centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(dist (N,), ahead (N,))`` of the points ``S`` places: ``dist`` the point-to-plane
+    distance to T1's first surface on the ray from the first camera (inf: no hit), ``ahead``
+    how far the point lies in front of that surface along the ray (m; negative: behind it;
+    NaN: no hit)."""
+    C = S.apply(local_centres[:1])[0]
+    p = S.apply(local_points)
+    q, nrm, hit = ray_correspondences(scene, C, p)
+    dist = np.where(hit, np.abs(np.einsum("ij,ij->i", nrm, p - q)), np.inf)
+    ahead = np.where(hit, np.linalg.norm(q - C, axis=1) - np.linalg.norm(p - C, axis=1), np.nan)
+    return dist, ahead
+
+
+def one_sided_share(dist: np.ndarray, ahead: np.ndarray, fit_m: float, off_m: float) -> float:
+    """Of the points off T1 (``dist >= fit_m``, with a T1 surface on their ray), the share
+    that lies more than ``off_m`` on the side most of them lie on (in front of T1: new
+    structure; behind: structure gone). Change leaves a pair's points off T1 on one side; a
+    wrong alignment scatters them on both, and near it."""
+    off = (dist >= fit_m) & np.isfinite(ahead)
+    if not off.any():
+        return 0.0
+    a = ahead[off]
+    return float(max((a > off_m).sum(), (a < -off_m).sum()) / len(a))
+
+
 def align_to_mesh(scene, local_points: np.ndarray, local_centres: np.ndarray, gnss: np.ndarray,
                   init: Similarity, gnss_sigma_m: float = 1.0, point_sigma_m: float = 0.3,
                   iterations: int = 25, fit_m: float = 1.0, weights_gnss: np.ndarray | None = None,
@@ -202,9 +228,7 @@ def align_to_mesh(scene, local_points: np.ndarray, local_centres: np.ndarray, gn
         c_scale = max(2.0 * fit_m, c_scale * 0.7)
         if np.abs(d).max() < 1e-6 and c_scale <= 2.0 * fit_m:
             break
-    p = S.apply(local_points)
-    q, nrm, hit = ray_correspondences(scene, S.apply(local_centres[:1])[0], p)
-    dist = np.where(hit, np.abs(np.einsum("ij,ij->i", nrm, p - q)), np.inf)
+    dist, _ = fit_residuals(scene, S, local_points, local_centres)
     fit = dist < fit_m
     stats = {"fitness": float(fit.mean()) if n else 0.0, "rmse": float(np.sqrt(np.mean(dist[fit] ** 2))) if fit.any() else float("nan"),
              "iterations": it + 1, "scale": S.s, "centre_shift_m": float(np.linalg.norm(S.apply(local_centres) - gnss, axis=1).mean())}
@@ -218,11 +242,25 @@ def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
 
 def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: Pose, scene,
              gnss_sigma_m: tuple[float, float] = (1.0, 1.0), icp_iterations: int = 15, fit_m: float = 1.0,
-             min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5) -> TwoView:
+             min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5,
+             change_min_fit: float | None = None, change_min_points: int = 60, change_one_sided: float = 0.8,
+             change_off_m: float = 3.0) -> TwoView:
     """Matched pixels ``x1, x2 (N, 2)`` of two captures with reported poses -> triangulated
     world points aligned to T1 and refined poses (module docstring, steps 1-3).
     ``gnss_sigma_m`` per capture (a capture already refined gets a tighter prior). Raises
-    ``ValueError`` when the pair gives no usable geometry."""
+    ``ValueError`` when the pair gives no usable geometry.
+
+    Aligned: at least ``min_fit`` of the points fit T1 and neither camera turned more than
+    4 ``attitude_sigma_deg`` off its reported attitude. With ``change_min_fit`` (not in the
+    paper), a pair whose view is dominated by change is aligned too, on its unchanged part:
+    at least ``change_min_fit`` and ``change_min_points`` of the points fit, the attitude
+    check holds, and of the points off T1 at least ``change_one_sided`` lie more than
+    ``change_off_m`` on one side of it (``one_sided_share``; ``stats['aligned_on']`` then
+    says ``'unchanged part'``). Measured over a 400 m flight's 799 pairs against the true
+    poses (docs/perception.md, "Views dominated by a change"): a new 79 m tower filled the
+    views over it, and their pairs fit T1 at 0.2-0.5; the 11 such pairs placed the partner
+    1.05 m (median) and 0.62 deg off the truth, against 1.04 m and 0.54 deg for the 594
+    aligned ones."""
     R, t, inl = relative_pose(x1, x2, K)
     if inl.sum() < min_inliers:
         raise ValueError(f"only {int(inl.sum())} essential-matrix inliers")
@@ -258,7 +296,16 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
     # one flagged whole roofs and a tower's facade as changed)
     dev = max(_angle_deg(S.R, pose1.rotation), _angle_deg(S.R @ R.T, pose2.rotation))
     stats["attitude_change_deg"] = dev
-    aligned = stats["fitness"] >= min_fit and dev <= 4.0 * attitude_sigma_deg
+    steady = dev <= 4.0 * attitude_sigma_deg
+    aligned = stats["fitness"] >= min_fit and steady
+    if not aligned and steady and change_min_fit is not None and stats["fitness"] >= change_min_fit:
+        dist, ahead = fit_residuals(scene, S, X, centres_local)
+        if int((dist < fit_m).sum()) >= change_min_points:
+            share = one_sided_share(dist, ahead, fit_m, change_off_m)
+            stats["one_sided"] = round(share, 3)
+            if share >= change_one_sided:
+                aligned = True
+                stats["aligned_on"] = "unchanged part"
     if not aligned:
         S = init
     P = S.apply(X)

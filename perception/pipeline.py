@@ -418,7 +418,9 @@ class ChangePerception:
                 tv = two_view(pts_a, pts_b, self.K, fr.pose, reported,
                               self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
                               icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
-                              min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg)
+                              min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg,
+                              change_min_fit=p.change_min_fit if p.align_on_unchanged else None,
+                              change_one_sided=p.change_one_sided)
             except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
                 stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
                 timings["geometry"] += time.perf_counter() - t0
@@ -432,6 +434,8 @@ class ChangePerception:
         stats.update({"partners": len(pairs), "aligned": refined})
         if best is not None:
             stats.update({k: best.stats[k] for k in ("matches", "inliers", "points", "fitness", "rmse", "scale")})
+            if "aligned_on" in best.stats:
+                stats["aligned_on"] = best.stats["aligned_on"]
         # T1 render at the refined pose (depth, labels; rgb for the appearance cue)
         t0 = time.perf_counter()
         mode = p.appearance if p.appearance in ("full", "near", "off") else ("full" if p.appearance else "off")

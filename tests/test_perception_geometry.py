@@ -313,3 +313,44 @@ def test_the_roof_sweep_puts_a_weakly_textured_new_roof_at_its_height():
     far = Pose(np.array([60.0, -40, 90]), R)   # its image ends before the new box
     gf, df = to_gray(world.render(cam, far.position, R).rgb, 1.0), Renderer(t1, "none").render(cam, far.position, R, with_rgb=False)
     assert len(roof_sweep(ga, gf, da.depth, k, a, far, cand | same)[0]) < 10
+
+
+def _tower_pair(t1_boxes):
+    """A new 40 m tower (40 x 30 m) fills much of two nadir captures 20 m apart at 80 m;
+    T1 (``t1_boxes`` beside two low buildings) does not have it. Reported poses 0.5-0.9 m off."""
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    a, b = Pose(np.array([-10.0, 0, 80]), R), Pose(np.array([10.0, 3, 80]), R)
+    base = [(-45, 30, 14, 12, 12), (40, -30, 12, 16, 9)]
+    t2, t1 = box_mesh(base + [(5, 0, 40, 30, 40)], size=200), box_mesh(base + list(t1_boxes), size=200)
+    X = _visible_points(t2, a, stride=6)
+    x1, x2 = _px(X, a), _px(X, b)
+    inside = (x2[:, 0] > 0) & (x2[:, 0] < CAM.width) & (x2[:, 1] > 0) & (x2[:, 1] < CAM.height)
+    ra, rb = Pose(a.position + [0.6, -0.4, 0.5], a.rotation), Pose(b.position + [-0.5, 0.3, -0.4], b.rotation)
+    return x1[inside], x2[inside], a, b, ra, rb, t1.raycasting_scene()
+
+
+def test_a_view_a_new_tower_dominates_is_aligned_on_its_unchanged_part():
+    x1, x2, a, b, ra, rb, scene = _tower_pair([])
+    plain = two_view(x1, x2, K, ra, rb, scene)
+    assert not plain.aligned and 0.3 < plain.stats["fitness"] < 0.6  # the tower's points do not fit T1
+    tv = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15)
+    assert tv.aligned and tv.stats["aligned_on"] == "unchanged part" and tv.stats["one_sided"] >= 0.95
+    assert np.linalg.norm(tv.poses[0].position - a.position) < 0.1 and np.linalg.norm(tv.poses[1].position - b.position) < 0.1
+    # the tower's points then stand in front of T1 by tens of metres: the change cue's evidence
+    diff, _ = ray_range_compare(scene, tv.points, tv.poses[0].position, np.zeros(10**6, int))
+    assert (diff > 20).mean() > 0.3
+    # points off T1 on both sides (a building gone where another stands new) are no
+    # unchanged part to align on: refused as before
+    mx1, mx2, _, _, _, _, mscene = _tower_pair([(-25, -15, 40, 30, 35)])
+    mixed = two_view(mx1, mx2, K, ra, rb, mscene, change_min_fit=0.15)
+    assert not mixed.aligned and mixed.stats["one_sided"] < 0.8
+
+
+def test_one_sided_share_counts_the_points_off_t1_on_their_side():
+    from perception.geometry import one_sided_share
+
+    dist = np.array([0.1, 0.2, 5.0, 6.0, 7.0, 8.0, 2.0, np.inf])
+    ahead = np.array([0.1, -0.2, 12.0, 15.0, 20.0, -9.0, 1.5, np.nan])
+    # off T1 with a surface on the ray: 5 points; 3 in front by > 3 m, 1 behind, 1 near
+    assert one_sided_share(dist, ahead, fit_m=1.0, off_m=3.0) == pytest.approx(3 / 5)
+    assert one_sided_share(dist[:2], ahead[:2], fit_m=1.0, off_m=3.0) == 0.0
