@@ -131,10 +131,11 @@ class PerceptionConfig(StrictModel):
     sweep_min_ncc: float = Field(0.8, gt=0, le=1, description="roof sweep: the NCC a pixel's best plane needs")
     stereo_sigma_px: float = Field(1.5, gt=0, description="stereo cue: a change must exceed this many pixels of "
                                    "disparity in range, and range_threshold_m")
-    new_building_footprint: Literal["hull", "rectangle"] = Field("rectangle", description="the reported footprint of "
-                                  "a new building standing clear of T1's buildings: the hull of its evidence, or the "
-                                  "rectangle in the street grid of T1's walls around it that bounds it "
-                                  "(perception.footprint; the hull where no grid is clear)")
+    new_building_footprint: Literal["hull", "rectangle", "octagon"] = Field("octagon", description="the reported "
+                                  "footprint of a new building standing clear of T1's buildings: the hull of its "
+                                  "evidence, the rectangle in the street grid of T1's walls around it that bounds "
+                                  "it, or that rectangle with the corners the evidence does not reach along the "
+                                  "diagonals cut off (perception.footprint; the hull where no grid is clear)")
     roof_trim: bool = Field(True, description="at the end of a flight every capture votes on the feet of a new "
                             "building's roof cells; edge cells whose feet captures show unmasked, and verified "
                             "unchanged against T1, are trimmed off its hull (perception.confirm.trim_roof)")

@@ -126,8 +126,8 @@ def change_checks(props: dict) -> str:
         out.append(f"confirmed by {c['confirmed']} of {c['voted']} voted points from {c['views']} captures "
                    f"(share {c['share']:.2f})" if c.get("voted") else "no capture could vote on its evidence")
     f = props.get("footprint")
-    if f and f.get("shape") == "rectangle":
-        out.append(f"footprint: rectangle in the street grid ({f['grid_deg']:.1f}°; evidence hull "
+    if f and f.get("shape") in ("rectangle", "octagon"):
+        out.append(f"footprint: {f['shape']} in the street grid ({f['grid_deg']:.1f}°; evidence hull "
                    f"{f['hull_volume_m3']:.0f} m³)")
     t = props.get("roof_trim")
     if t:

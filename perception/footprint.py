@@ -1,4 +1,4 @@
-"""The footprint of a new building: a rectangle in the local street grid (not in the paper).
+"""The footprint of a new building: a rectangle or an octagon in the local street grid (not in the paper).
 
 Why. The paper's change area is the convex hull of the points DUSt3R reconstructs from the
 latest eight images (Sec. 5). Revisit's classical evidence for a new building is its
@@ -21,6 +21,12 @@ stays. Only areas of new structure standing clear of every T1 building get the
 rectangle (``applies``): a raised or extended building's volume is completed with its
 T1 building (``perception.extract.BuildingObjects``), which already gives its shape, and
 an excavation keeps its hull (its sloped sides: a rectangle lowered 7 of 9 pits' IoU).
+
+The octagon (``octagonal_footprint``, the default since 2026-12-24): that rectangle cut by
+the rectangle at 45 degrees to the grid bounding the evidence too. The rectangle fills out
+every protrusion of the evidence to a full side (an L-shaped building's missing quarter, a
+ghost strip along part of a side); measured on 13 added buildings of nine flights, mean
+IoU 0.576 with the rectangle, 0.602 with the octagon (docs/perception.md).
 """
 
 from __future__ import annotations
@@ -114,6 +120,30 @@ def rectangular_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
     corners = np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T
     z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
     return np.vstack([np.c_[corners, np.full(4, z0)], np.c_[corners, np.full(4, z1)]])
+
+
+def octagonal_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
+    """``(2K, 3)``: the prism whose plan is the rectangle along ``theta`` bounding
+    ``vertices (N, 3)`` cut by the rectangle along ``theta + 45 deg`` bounding them (an
+    octagon, fewer sides where a cut misses), and whose height range is theirs. A corner of
+    the grid rectangle the evidence does not reach along the diagonal is cut off through the
+    farthest point that does: an L-shaped building's convex hull, or a ghost strip along
+    part of one side, is not filled out to the whole bounding rectangle."""
+    import shapely.geometry as sg
+
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+
+    def box(th: float):
+        c, s = np.cos(th), np.sin(th)
+        R = np.array([[c, -s], [s, c]])
+        uv = v[:, :2] @ R
+        (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+        return sg.Polygon(np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T)
+
+    plan = box(theta).intersection(box(theta + np.pi / 4.0))
+    xy = np.asarray(plan.exterior.coords, np.float64)[:-1]
+    z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
+    return np.vstack([np.c_[xy, np.full(len(xy), z0)], np.c_[xy, np.full(len(xy), z1)]])
 
 
 def applies(kind: str, core_over: np.ndarray, points_over: np.ndarray, max_over: float = 0.1) -> bool:

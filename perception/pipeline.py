@@ -167,12 +167,12 @@ class ChangePerception:
         core = target.core if len(target.core) else target.points
         return applies(target.kind, self._plan.over(core), self._plan.over(target.points))
 
-    def footprint_of(self, target, min_strength: float = 0.6, radius_m: float = 80.0):
+    def footprint_of(self, target, min_strength: float = 0.6, radius_m: float = 80.0, shape: str = "rectangle"):
         """The rectangle in T1's street grid that bounds ``target``'s hull
         (``perception.track.Target``; ``perception.footprint``) as ``(vertices (8, 3), theta,
         strength)``, or None where it does not apply: not new structure clear of T1's
         buildings, or no clear grid within ``radius_m`` (``strength < min_strength``)."""
-        from perception.footprint import WallField, grid_orientation, rectangular_footprint
+        from perception.footprint import WallField, grid_orientation, octagonal_footprint, rectangular_footprint
 
         if self._walls is None:  # built once, at the end of the flight
             self._walls = WallField.of(self.t1)
@@ -181,7 +181,8 @@ class ChangePerception:
         theta, strength = grid_orientation(self._walls, target.hull_vertices[:, :2].mean(axis=0), radius_m)
         if strength < min_strength:
             return None
-        return rectangular_footprint(target.hull_vertices, theta), theta, strength
+        fit = octagonal_footprint if shape == "octagon" else rectangular_footprint
+        return fit(target.hull_vertices, theta), theta, strength
 
     def trim_roofs(self, targets: list, params=None, within_site: bool = False) -> list:
         """``targets`` (``perception.track.Target``) with the roof cells of each new

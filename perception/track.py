@@ -256,24 +256,25 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
                         occlusion_check=getattr(config, "occlusion_check", True), confirm=confirm)
     if perception is not None and getattr(config, "roof_trim", False) and hasattr(perception, "trim_roofs"):
         out = perception.trim_roofs(out, within_site=bool(getattr(config, "site_clip", False)))
-    if perception is not None and getattr(config, "new_building_footprint", "hull") == "rectangle" \
-            and hasattr(perception, "footprint_of"):
-        out = [regular_footprint(t, perception.footprint_of(t)) for t in out]
+    shape = getattr(config, "new_building_footprint", "hull")
+    if perception is not None and shape in ("rectangle", "octagon") and hasattr(perception, "footprint_of"):
+        out = [regular_footprint(t, perception.footprint_of(t, shape=shape), shape) for t in out]
     if perception is not None and getattr(config, "site_clip", False) and hasattr(perception, "clip_to_site"):
         out = perception.clip_to_site(out, min_volume_m3=config.min_change_volume_m3)
     return out
 
 
-def regular_footprint(t: Target, box) -> Target:
-    """``t`` with the hull of ``box`` = ``(vertices (8, 3), theta, strength)`` from
-    ``ChangePerception.footprint_of`` (``perception.footprint``), or ``t`` itself (None)."""
+def regular_footprint(t: Target, box, shape: str = "rectangle") -> Target:
+    """``t`` with the hull of ``box`` = ``(vertices (K, 3), theta, strength)`` from
+    ``ChangePerception.footprint_of`` (``perception.footprint``: a ``shape`` 'rectangle' or
+    'octagon' in the street grid), or ``t`` itself (None)."""
     if box is None:
         return t
     V, F, vol = convex_hull(box[0])
     if not len(F):
         return t
     return replace(t, hull_vertices=V, hull_faces=F, volume=vol,
-                   footprint={"shape": "rectangle", "grid_deg": round(float(np.degrees(box[1])), 2),
+                   footprint={"shape": shape, "grid_deg": round(float(np.degrees(box[1])), 2),
                               "grid_strength": round(float(box[2]), 3), "hull_volume_m3": round(float(t.volume), 1)})
 
 

@@ -102,3 +102,22 @@ def test_the_building_plan_knows_where_t1_has_buildings():
     pts = np.array([[0.0, 0.0, 5.0], [40.0, 0.0, 18.0], [53.5, 0.0, 1.0], [52.5, 0.0, 1.0]])
     assert plan.over(pts).tolist() == [False, True, False, True]
 
+
+
+def test_the_octagon_keeps_an_l_shaped_buildings_cut_corner_the_rectangle_fills():
+    """An L-shaped new building (30 x 30 m, its 12 x 12 m north-east quarter missing): its
+    ground truth is the L's convex hull. The octagon (the grid rectangle cut by the 45-degree
+    rectangle) is that hull; the rectangle fills the missing quarter's triangle too. With
+    evidence along one diagonal only (two corners unmasked), the rectangle recovers the
+    building and the octagon cuts the corners the evidence does not reach."""
+    from perception.footprint import octagonal_footprint, rectangular_footprint
+
+    L = np.array([[0, 0], [30, 0], [30, 18], [18, 18], [18, 30], [0, 30]], float)
+    ell = np.vstack([np.c_[L, np.zeros(6)], np.c_[L, np.full(6, 20.0)]])
+    assert _volume_iou(octagonal_footprint(ell, 0.0), ell) > 0.97
+    assert _volume_iou(rectangular_footprint(ell, 0.0), ell) < 0.93
+    band = np.array([[-15, -10], [-5, -10], [15, 3], [15, 10], [5, 10], [-15, -3]], float)
+    evidence = np.vstack([np.c_[band, np.zeros(6)], np.c_[band, np.full(6, 20.0)]])
+    truth = _box(np.zeros(2), (30.0, 20.0), 0.0)
+    rect, octa = _volume_iou(rectangular_footprint(evidence, 0.0), truth), _volume_iou(octagonal_footprint(evidence, 0.0), truth)
+    assert rect > 0.95 and 0.65 < octa < 0.8

@@ -63,15 +63,15 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     assert len(kept) >= len(summary["changes"]) and all(a["views"] >= 3 for a in kept)
     props = [f["properties"] for f in json.loads((out / "changes.geojson").read_text())["features"]]
     assert all(p["confirmation"]["kept"] and p["confirmation"]["voted"] >= 10 for p in props)
-    # the new box stands clear of T1's building: its footprint is the rectangle in the grid
+    # the new box stands clear of T1's building: its footprint is the octagon in the grid
     # of that building's walls (perception.footprint), no smaller than its evidence's hull
     added = [p for p in props if p["kind"] == "added"]
-    assert added and all(p["footprint"]["shape"] == "rectangle" and abs(p["footprint"]["grid_deg"]) < 1.0
+    assert added and all(p["footprint"]["shape"] == "octagon" and abs(p["footprint"]["grid_deg"]) < 1.0
                          and p["volume_m3"] >= p["footprint"]["hull_volume_m3"] for p in added)
     # the flight's roof trim looked at it (perception.confirm.trim_roof), and the report says what the checks did
     assert all(p["roof_trim"]["cells"] >= 20 and not p["roof_trim"]["reverted"] for p in added)
     page = (out / "report.html").read_text()
-    assert page.count("voted points from") == len(props) and "footprint: rectangle" in page and "roof trim" in page
+    assert page.count("voted points from") == len(props) and "footprint: octagon" in page and "roof trim" in page
     assert summary["planner"]["modes"]["explore"] >= 1
     assert summary["planner"]["prior_seen_fraction"] == 1.0
     ev = run_evaluate(out, root)
