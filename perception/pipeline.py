@@ -168,10 +168,11 @@ class ChangePerception:
         return applies(target.kind, self._plan.over(core), self._plan.over(target.points))
 
     def footprint_of(self, target, min_strength: float = 0.6, radius_m: float = 80.0, shape: str = "rectangle"):
-        """The rectangle in T1's street grid that bounds ``target``'s hull
-        (``perception.track.Target``; ``perception.footprint``) as ``(vertices (8, 3), theta,
-        strength)``, or None where it does not apply: not new structure clear of T1's
-        buildings, or no clear grid within ``radius_m`` (``strength < min_strength``)."""
+        """The ``shape`` ('rectangle' or 'octagon') in T1's street grid that bounds
+        ``target``'s hull (``perception.track.Target``; ``perception.footprint``) as
+        ``(vertices (K, 3), theta, strength)``, or None where it does not apply: not new
+        structure clear of T1's buildings, or no clear grid within ``radius_m``
+        (``strength < min_strength``)."""
         from perception.footprint import WallField, grid_orientation, octagonal_footprint, rectangular_footprint
 
         if self._walls is None:  # built once, at the end of the flight
@@ -207,13 +208,14 @@ class ChangePerception:
             if not self.stands_clear(t):
                 out.append(t)
                 continue
-            pts, core = t.points, t.core
             if within_site:
-                pts = pts[self.site_plan().outside_m(pts) <= 0.0]
-                core = core[self.site_plan().outside_m(core) <= 0.0] if len(core) else core
-                if len(pts) < 4:
-                    out.append(t)
-                    continue
+                inside = self.site_plan().outside_m(t.points) <= 0.0
+                if 4 <= inside.sum() < len(inside):
+                    V, F, vol = convex_hull(t.points[inside])
+                    core = t.core[self.site_plan().outside_m(t.core) <= 0.0] if len(t.core) else t.core
+                    t = replace(t, points=t.points[inside], hull_vertices=V, hull_faces=F, volume=vol, core=core,
+                                history=t.history + [f"{int((~inside).sum())} points past the site's plan left out"])
+            pts, core = t.points, t.core
             trim = trim_roof(pts, self.ground, self.flight_views, self.K_s, self.scene,
                              [o for a, o in occ if a != i], params)
             if trim is None or not trim.trimmed:
