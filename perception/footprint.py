@@ -22,11 +22,13 @@ rectangle (``applies``): a raised or extended building's volume is completed wit
 T1 building (``perception.extract.BuildingObjects``), which already gives its shape, and
 an excavation keeps its hull (its sloped sides: a rectangle lowered 7 of 9 pits' IoU).
 
-The octagon (``octagonal_footprint``, the default since 2026-12-24): that rectangle cut by
-the rectangle at 45 degrees to the grid bounding the evidence too. The rectangle fills out
+The octagon (``octagonal_footprint``, the default since 2026-12-24): the rectangle that
+bounds the 1st-99th percentiles of the area's points along the grid axes, cut by the
+rectangle at 45 degrees to the grid that bounds the evidence hull. The rectangle fills out
 every protrusion of the evidence to a full side (an L-shaped building's missing quarter, a
-ghost strip along part of a side); measured on 13 added buildings of nine flights, mean
-IoU 0.576 with the rectangle, 0.602 with the octagon (docs/perception.md).
+ghost strip along part of a side, a tower's stray roof points); measured on 15 added
+buildings of ten flights, mean IoU 0.587 with the rectangle, 0.632 with the octagon
+(docs/perception.md).
 """
 
 from __future__ import annotations
@@ -122,25 +124,33 @@ def rectangular_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
     return np.vstack([np.c_[corners, np.full(4, z0)], np.c_[corners, np.full(4, z1)]])
 
 
-def octagonal_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
-    """``(2K, 3)``: the prism whose plan is the rectangle along ``theta`` bounding
-    ``vertices (N, 3)`` cut by the rectangle along ``theta + 45 deg`` bounding them (an
-    octagon, fewer sides where a cut misses), and whose height range is theirs. A corner of
-    the grid rectangle the evidence does not reach along the diagonal is cut off through the
-    farthest point that does: an L-shaped building's convex hull, or a ghost strip along
-    part of one side, is not filled out to the whole bounding rectangle."""
+def octagonal_footprint(vertices: np.ndarray, theta: float, points: np.ndarray | None = None,
+                        percentile: float = 1.0) -> np.ndarray:
+    """``(2K, 3)``: the prism whose plan is the rectangle along ``theta`` that bounds the
+    area, cut by the rectangle along ``theta + 45 deg`` that bounds ``vertices (N, 3)`` (its
+    evidence hull): an octagon, fewer sides where a cut misses; its height range is the
+    vertices'. The grid rectangle bounds ``vertices``, or with ``points (M, 3)`` (the area's
+    points) their ``percentile``-th to ``100 - percentile``-th percentiles along each grid
+    axis: a few stray roof points metres past a wall (facade ghosts the trim left, a tall
+    tower's above all) do not carry a whole side out with them. A corner of the grid
+    rectangle the evidence does not reach along the diagonal is cut off through the farthest
+    hull vertex that does: an L-shaped building is not filled out to its bounding rectangle."""
     import shapely.geometry as sg
 
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
 
-    def box(th: float):
+    def box(th: float, xy: np.ndarray, q: float):
         c, s = np.cos(th), np.sin(th)
         R = np.array([[c, -s], [s, c]])
-        uv = v[:, :2] @ R
-        (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+        uv = xy @ R
+        (u0, v0), (u1, v1) = np.percentile(uv, q, axis=0), np.percentile(uv, 100.0 - q, axis=0)
         return sg.Polygon(np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T)
 
-    plan = box(theta).intersection(box(theta + np.pi / 4.0))
+    grid = box(theta, v[:, :2], 0.0) if points is None or len(points) < 20 else \
+        box(theta, np.asarray(points, np.float64)[:, :2], percentile)
+    plan = grid.intersection(box(theta + np.pi / 4.0, v[:, :2], 0.0))
+    if plan.is_empty or plan.area <= 0:
+        plan = grid
     xy = np.asarray(plan.exterior.coords, np.float64)[:-1]
     z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
     return np.vstack([np.c_[xy, np.full(len(xy), z0)], np.c_[xy, np.full(len(xy), z1)]])

@@ -182,8 +182,9 @@ class ChangePerception:
         theta, strength = grid_orientation(self._walls, target.hull_vertices[:, :2].mean(axis=0), radius_m)
         if strength < min_strength:
             return None
-        fit = octagonal_footprint if shape == "octagon" else rectangular_footprint
-        return fit(target.hull_vertices, theta), theta, strength
+        if shape == "octagon":
+            return octagonal_footprint(target.hull_vertices, theta, points=target.points), theta, strength
+        return rectangular_footprint(target.hull_vertices, theta), theta, strength
 
     def trim_roofs(self, targets: list, params=None, within_site: bool = False) -> list:
         """``targets`` (``perception.track.Target``) with the roof cells of each new

@@ -121,3 +121,26 @@ def test_the_octagon_keeps_an_l_shaped_buildings_cut_corner_the_rectangle_fills(
     truth = _box(np.zeros(2), (30.0, 20.0), 0.0)
     rect, octa = _volume_iou(rectangular_footprint(evidence, 0.0), truth), _volume_iou(octagonal_footprint(evidence, 0.0), truth)
     assert rect > 0.95 and 0.65 < octa < 0.8
+
+
+def test_stray_roof_points_past_a_wall_do_not_carry_the_octagons_side():
+    """A 30 x 20 m roof's points (a 1 m grid, filled to the ground) and five stray roof points
+    8 m past its east wall: the octagon's grid rectangle bounds the points' 1st-99th
+    percentiles, so its east side stays at the wall; bounding the hull it goes to the strays."""
+    from perception.footprint import octagonal_footprint
+
+    xs, ys = np.meshgrid(np.arange(-15.0, 15.01), np.arange(-10.0, 10.01))
+    roof = np.concatenate([np.c_[xs.ravel(), ys.ravel(), np.full(xs.size, z)] for z in (0.0, 10.0, 20.0)])
+    strays = np.c_[np.full(5, 23.0), np.linspace(-3, 3, 5), np.full(5, 20.0)]
+    pts = np.vstack([roof, strays])
+    hull = np.vstack([box_corners_of(roof), strays])  # the evidence hull's vertices
+    robust = octagonal_footprint(hull, 0.0, points=pts)
+    plain = octagonal_footprint(hull, 0.0)
+    assert robust[:, 0].max() < 15.01 and plain[:, 0].max() == pytest.approx(23.0)
+    truth = _box(np.zeros(2), (30.0, 20.0), 0.0)
+    assert _volume_iou(robust, truth) > 0.9 > _volume_iou(plain, truth)
+
+
+def box_corners_of(p):
+    lo, hi = p.min(0), p.max(0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
