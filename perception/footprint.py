@@ -111,17 +111,31 @@ def grid_orientation(walls: WallField, center_xy: np.ndarray, radius_m: float = 
     return float(np.arctan2(s, c) / 4.0), float(np.hypot(c, s) / total)
 
 
+def _grid_rectangle(xy: np.ndarray, theta: float, percentile: float = 0.0) -> np.ndarray:
+    """``(4, 2)`` counter-clockwise corners of the rectangle along ``theta`` that bounds the
+    ``percentile``-th to ``100 - percentile``-th percentiles of ``xy (N, 2)`` along its axes
+    (0: their extremes)."""
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, -s], [s, c]])  # grid frame -> ENU
+    uv = np.asarray(xy, np.float64) @ R  # ENU -> grid frame
+    if percentile > 0:
+        (u0, v0), (u1, v1) = np.percentile(uv, percentile, axis=0), np.percentile(uv, 100.0 - percentile, axis=0)
+    else:
+        (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+    return np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T
+
+
+def _prism(plan: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """``(2K, 3)``: the plan polygon ``(K, 2)`` at the height range of ``vertices (N, 3)``."""
+    z0, z1 = float(vertices[:, 2].min()), float(vertices[:, 2].max())
+    return np.vstack([np.c_[plan, np.full(len(plan), z0)], np.c_[plan, np.full(len(plan), z1)]])
+
+
 def rectangular_footprint(vertices: np.ndarray, theta: float) -> np.ndarray:
     """``(8, 3)``: the box whose plan is the rectangle along ``theta`` bounding
     ``vertices (N, 3)`` and whose height range is theirs."""
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
-    c, s = np.cos(theta), np.sin(theta)
-    R = np.array([[c, -s], [s, c]])  # grid frame -> ENU
-    uv = v[:, :2] @ R  # ENU -> grid frame
-    (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
-    corners = np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T
-    z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
-    return np.vstack([np.c_[corners, np.full(4, z0)], np.c_[corners, np.full(4, z1)]])
+    return _prism(_grid_rectangle(v[:, :2], theta), v)
 
 
 def octagonal_footprint(vertices: np.ndarray, theta: float, points: np.ndarray | None = None,
@@ -138,22 +152,14 @@ def octagonal_footprint(vertices: np.ndarray, theta: float, points: np.ndarray |
     import shapely.geometry as sg
 
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
-
-    def box(th: float, xy: np.ndarray, q: float):
-        c, s = np.cos(th), np.sin(th)
-        R = np.array([[c, -s], [s, c]])
-        uv = xy @ R
-        (u0, v0), (u1, v1) = np.percentile(uv, q, axis=0), np.percentile(uv, 100.0 - q, axis=0)
-        return sg.Polygon(np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]]) @ R.T)
-
-    grid = box(theta, v[:, :2], 0.0) if points is None or len(points) < 20 else \
-        box(theta, np.asarray(points, np.float64)[:, :2], percentile)
-    plan = grid.intersection(box(theta + np.pi / 4.0, v[:, :2], 0.0))
+    if points is None or len(points) < 20:
+        grid = sg.Polygon(_grid_rectangle(v[:, :2], theta))
+    else:
+        grid = sg.Polygon(_grid_rectangle(np.asarray(points, np.float64)[:, :2], theta, percentile))
+    plan = grid.intersection(sg.Polygon(_grid_rectangle(v[:, :2], theta + np.pi / 4.0)))
     if plan.is_empty or plan.area <= 0:
         plan = grid
-    xy = np.asarray(plan.exterior.coords, np.float64)[:-1]
-    z0, z1 = float(v[:, 2].min()), float(v[:, 2].max())
-    return np.vstack([np.c_[xy, np.full(len(xy), z0)], np.c_[xy, np.full(len(xy), z1)]])
+    return _prism(np.asarray(plan.exterior.coords, np.float64)[:-1], v)
 
 
 def applies(kind: str, core_over: np.ndarray, points_over: np.ndarray, max_over: float = 0.1) -> bool:

@@ -194,8 +194,8 @@ class ChangePerception:
         ``Target.trim``; the others, and an area nothing was trimmed from, as they are.
         ``within_site``: the points past the site's plan (``perception.site``) are left out
         first. They are roof pixels back-projected where T1 has nothing: no capture can
-        verify their feet, so the trim never peels them, and the footprint rectangle drawn
-        next would reach out to them (the demo's added building, 7 m from the site's west
+        verify their feet, so the trim never peels them, and the footprint drawn next would
+        reach out to them (the demo's added building, 7 m from the site's west
         edge: IoU 0.626 -> 0.723 on the same frames)."""
         from dataclasses import replace
 
