@@ -104,6 +104,16 @@ class PerceptionConfig(StrictModel):
     refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "
                                                    "is not a change (0: off)")
     roof_extent: bool = Field(True, description="a new roof takes its extent from the masks at its height")
+    roof_foot_passes: int = Field(3, ge=1, le=10, description="rounds of the foot check of a new roof's extent, each "
+                                  "on the points the last one left")
+    roof_foot_geometric: bool = Field(True, description="the foot check of a new roof's extent reads the geometric "
+                                      "cue's mask only (a new building's shadow changes appearance, not geometry)")
+    roof_skips_receded: bool = Field(True, description="a new roof's extent takes no mask pixels from regions where "
+                                     "what changed lies behind T1 (a pit or a removal beside the building)")
+    receded_min_points: int = Field(5, ge=1, description="with roof_skips_receded: triangulated changed points behind "
+                                    "T1 a mask region needs to count as receded")
+    receded_max_front: float = Field(0.2, ge=0, le=1, description="with roof_skips_receded: the largest share of a "
+                                     "receded region's changed points that may lie in front of T1")
     vegetation_replaced: bool = Field(False, description="opt-in: a new roof's extent also takes the pixels where T1 "
                                       "shows trees and the capture shows nothing green (a building on a wooded lot); "
                                       "docs/perception.md, 'A new building on a wooded lot'")

@@ -154,6 +154,14 @@ class DetectionParams:
     merge_roofs: bool = True
     """groups with a roof extent that overlap in plan by half the smaller box are one
     change (``extract._merged_roofs``)"""
+    roof_skips_receded: bool = True
+    """a new roof's extent takes no pixels from the mask's regions where what changed lies
+    behind T1 (``detect.receded_regions``: at least ``receded_min_points`` of the view's
+    triangulated changed points there behind T1, at most ``receded_max_front`` of them in
+    front): a pit or a removal beside a new building puts its pixels on the roof's plane,
+    and their feet are changed ground, so no foot check refutes them"""
+    receded_min_points: int = 5
+    receded_max_front: float = 0.2
     roof_mask_support: float = 0.8
     """a roof-plane point is kept when at least this fraction of the recent views that see
     it mask it (the change voxels need 0.6): a facade's mask pixels back-project onto the
@@ -177,6 +185,14 @@ class DetectionParams:
     recent views look at the building from one side (measured on the demo's added
     building: the hull ran 5 m past two walls)"""
     roof_foot_m: float = 1.0
+    roof_foot_passes: int = 3
+    """rounds of the foot check, each on the points the last one left (their roof cells
+    hide fewer feet from the sight lines through them)"""
+    roof_foot_geometric: bool = True
+    """the foot check reads a foot masked in the geometric cue's mask only, before the
+    appearance cue extends it (``ViewRecord.foot_mask``): a new building's shadow on the
+    ground beside it changes its appearance, so the fused mask holds the feet of the ghost
+    points in front of its walls on the side away from the sun"""
     roof_foot_support: float = 0.5
     """the foot must be masked in at least this fraction of the views that judge it (and is
     only judged where at least ``min_view_support`` views do)"""

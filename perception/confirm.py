@@ -46,7 +46,10 @@ class FlightView:
     """What the confirmation keeps of one processed capture (all at the detection scale):
     the refined ``pose``, ``mask``, ``judged`` and ``consistent`` (the pixels the dense
     check verified against T1 with a partner: unchanged, positively) as ``np.packbits``
-    rows of the ``shape`` ``(h, w)`` image (15 kB each at 400 x 300)."""
+    rows of the ``shape`` ``(h, w)`` image (15 kB each at 400 x 300), ``geometric``: the
+    mask of the geometric cue alone, before the appearance cue extends it
+    (``detect.fuse``; None: not kept), and the ``partners`` ``(P, 3)``: the positions of
+    the cameras it was compared with (None: not kept)."""
 
     view_id: int
     pose: Pose
@@ -54,15 +57,19 @@ class FlightView:
     judged_bits: np.ndarray | None
     shape: tuple[int, int]
     consistent_bits: np.ndarray | None = None
+    partners: np.ndarray | None = None
+    geometric_bits: np.ndarray | None = None
 
     @classmethod
     def of(cls, view_id: int, pose: Pose, mask: np.ndarray, judged: np.ndarray | None,
-           consistent: np.ndarray | None = None) -> "FlightView":
+           consistent: np.ndarray | None = None, partners: np.ndarray | None = None,
+           geometric: np.ndarray | None = None) -> "FlightView":
+        def bits(m):
+            return None if m is None else np.packbits(np.asarray(m, bool), axis=1)
+
         return cls(int(view_id), Pose(np.array(pose.position, float), np.array(pose.rotation, float)),
-                   np.packbits(np.asarray(mask, bool), axis=1),
-                   None if judged is None else np.packbits(np.asarray(judged, bool), axis=1),
-                   tuple(np.asarray(mask).shape),
-                   None if consistent is None else np.packbits(np.asarray(consistent, bool), axis=1))
+                   bits(mask), bits(judged), tuple(np.asarray(mask).shape), bits(consistent),
+                   None if partners is None else np.asarray(partners, float).reshape(-1, 3), bits(geometric))
 
     def mask(self) -> np.ndarray:
         return np.unpackbits(self.mask_bits, axis=1, count=self.shape[1]).astype(bool)
@@ -71,6 +78,12 @@ class FlightView:
         if self.judged_bits is None:
             return None
         return np.unpackbits(self.judged_bits, axis=1, count=self.shape[1]).astype(bool)
+
+    def geometric(self) -> np.ndarray:
+        """The geometric cue's mask (the fused ``mask`` where the capture kept none)."""
+        if self.geometric_bits is None:
+            return self.mask()
+        return np.unpackbits(self.geometric_bits, axis=1, count=self.shape[1]).astype(bool)
 
     def consistent(self) -> np.ndarray:
         """The pixels verified unchanged (none where the capture kept no such map)."""
@@ -239,6 +252,8 @@ class RoofTrimParams:
     max_range_m: float = 400.0
     visible_tolerance_m: float = 1.0
     dilate_px: int = 1
+    partner_sight: bool = True
+    geometric_feet: bool = True
 
 
 @dataclass
@@ -283,13 +298,42 @@ def foot_votes(feet: np.ndarray, roof, views: list[FlightView], K: np.ndarray, s
     votes on a foot it shows through open air: in its image (at a judged pixel with
     ``judged_only``), within range, in front of T1 (open3d ray cast), its sight line not
     through the roof (``RoofCells.crossed``) nor through other new structure
-    (``occluders``: ``extract.Occluder``); the vote hits when the view's mask (dilated by
-    ``dilate_px``) holds the foot's pixel; ``verified`` counts the votes that miss at a
-    pixel the view's dense check verified unchanged against T1 (``FlightView.consistent``)."""
+    (``occluders``: ``extract.Occluder``), and with ``partner_sight`` where one of the
+    cameras it was compared with (``FlightView.partners``, when kept) had such a sight line
+    too; the vote hits when the view's mask (dilated by ``dilate_px``; with
+    ``geometric_feet`` the geometric cue's, ``FlightView.geometric``) holds the foot's
+    pixel; ``verified`` counts the votes that miss at a pixel the view's dense check
+    verified unchanged against T1 (``FlightView.consistent``).
+
+    Why the geometric cue alone. The fused mask extends a geometric region by the
+    appearance cells near it (``detect.fuse``), where the dense check verified nothing. A
+    new building's shadow on the ground beside it is such a region: its appearance
+    changed, and the dense check rarely verifies dark, low-contrast ground. The shadow's
+    feet read masked, and the ghost roof over them stayed (the ghost strips of the
+    rehearsal flights lay mostly on their buildings' north-east sides, away from its sun).
+
+    Why the partners. A capture's mask comes from comparing it with its partners through
+    T1's depth. Where the new building stands between a partner and the ground beside it,
+    that partner shows the building where T1 predicts the ground, and the mask flags the
+    ground: a band along the wall on the side away from the partner. A ghost roof point's
+    foot in that band reads masked, and the trim kept it (an added building of a 300 m
+    scene: the roof cells outside its walls, masked in half their votes).
+
+    Measured, both rules together, on eight replayed flights: 0-46 more roof cells trimmed
+    per new building, and the same mean IoU of their 15 added buildings (0.596); the
+    extraction's foot check read the same way (``perception.roof_foot_geometric``) is what
+    moved the hulls (docs/perception.md)."""
     F = np.asarray(feet, float).reshape(-1, 3)
     votes = np.zeros(len(F), np.int32)
     hits = np.zeros(len(F), np.int32)
     verified = np.zeros(len(F), np.int32)
+
+    def clear(C, X):  # sight lines from C to X through open air (not the roof, no occluder)
+        ok = ~roof.crossed(C, X)
+        for o in occluders:
+            ok &= ~o.hides(C, X)
+        return ok
+
     for fv in views:
         C = fv.pose.position
         if C[2] <= roof.height:
@@ -301,8 +345,13 @@ def foot_votes(feet: np.ndarray, roof, views: list[FlightView], K: np.ndarray, s
         vis = np.ones(len(idx), bool)
         for o in occluders:
             vis &= ~o.hides(C, F[idx])
+        if params.partner_sight and fv.partners is not None and len(fv.partners):
+            seen = np.zeros(len(idx), bool)
+            for Cp in fv.partners:
+                seen |= clear(Cp, F[idx])
+            vis &= seen
         idx, ui, vi = idx[vis], ui[vis], vi[vis]
-        m = _dilate(fv.mask(), params.dilate_px)[vi, ui]
+        m = _dilate(fv.geometric() if params.geometric_feet else fv.mask(), params.dilate_px)[vi, ui]
         votes[idx] += 1
         hits[idx] += m
         verified[idx] += ~m & fv.consistent()[vi, ui]

@@ -82,6 +82,41 @@ def remove_small(mask: np.ndarray, min_area: int) -> np.ndarray:
     return keep[lab]
 
 
+def receded_regions(mask: np.ndarray, uv_front: np.ndarray, uv_behind: np.ndarray, min_points: int = 5,
+                    max_front: float = 0.2) -> np.ndarray:
+    """``(h, w) bool``: the connected components (8-connected) of ``mask`` where what changed
+    lies behind T1 (not in the paper). ``uv_front (N, 2)`` / ``uv_behind (M, 2)``: the pixels
+    of the view's triangulated changed points in front of T1 (new structure) and behind it
+    (``ViewRecord.t2_sign``). A component is receded when at least ``min_points`` of its
+    points lie behind T1 and at most ``max_front`` of them in front: a removal or an
+    excavation, where what stood is gone and nothing new stands.
+
+    Why. A new roof takes its extent from the mask pixels back-projected onto its plane
+    (``extract.roof_plane_points``). A pit or a removal within the reach of the roof puts its
+    pixels on that plane too, beside the building, and the feet of those points are
+    changed ground, so neither the foot check nor the flight's trim can refute them
+    (``tests/test_perception_extract.py``: a 26 m pit 5 m from a new building). Measured
+    on eight replayed flights, it changed no hull: their pits and removals stood apart from
+    the new roofs, or their regions joined the building's (docs/perception.md)."""
+    h, w = mask.shape
+    out = np.zeros((h, w), bool)
+    if not mask.any() or len(uv_behind) < min_points:
+        return out
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+
+    def count(uv):
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        ok = np.isfinite(uv).all(axis=1)
+        u, v = np.round(uv[ok, 0]).astype(np.int64), np.round(uv[ok, 1]).astype(np.int64)
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return np.bincount(lab[v[ok], u[ok]], minlength=n)
+
+    behind, front = count(uv_behind), count(uv_front)
+    receded = (behind >= min_points) & (front <= max_front * (front + behind))
+    receded[0] = False  # the background
+    return receded[lab]
+
+
 def stereo_mask(pairs: list[tuple[np.ndarray, np.ndarray]], threshold_m: float, sigma_px: float,
                 dont_care: np.ndarray, min_area_px: int = 60, behind: bool = False) -> np.ndarray:
     """Change pixels of the dense stereo cue: ``pairs`` of ``(diff, resolution)`` per

@@ -113,10 +113,38 @@ class ViewRecord:
     replaced: np.ndarray | None = None
     """``(h, w) bool`` T1 trees the capture no longer shows (``detect.vegetation_replaced``):
     mask pixels for a new roof's extent only (``roof_plane_points``), or None"""
+    receded: np.ndarray | None = None
+    """``(h, w) bool`` the mask's regions where what changed lies behind T1 -- a removal, an
+    excavation (``detect.receded_regions``): no pixels for a new roof's extent, or None"""
+    geometric: np.ndarray | None = None
+    """``(h, w) bool`` the geometric cue's mask, before the appearance cue extends it
+    (``detect.fuse``), or None (then ``mask``): what a new roof's feet are judged on"""
+
+    def receded_regions(self, min_points: int = 5, max_front: float = 0.2) -> np.ndarray | None:
+        """The mask's regions where what changed lies behind T1 (``detect.receded_regions``)
+        from the view's own triangulated changed points (new structure: ``t2_sign > 0`` and
+        the swept roofs), or None where there are none."""
+        from perception.detect import receded_regions
+
+        def uv(points):
+            u, v, z = project_points(np.asarray(points, float).reshape(-1, 3), self.K, self.pose)
+            return np.column_stack([u, v])[z > 0]
+
+        sign = np.asarray(self.t2_sign).reshape(-1)
+        front = np.concatenate([uv(self.t2_changed[sign > 0]), uv(self.t2_swept)])
+        out = receded_regions(self.mask, front, uv(self.t2_changed[sign < 0]), min_points, max_front)
+        return out if out.any() else None
+
+    def foot_mask(self) -> np.ndarray:
+        """The pixels a roof point's foot reads changed in: the geometric cue's mask (a new
+        building's shadow beside it changes its appearance, not its geometry)."""
+        return self.mask if self.geometric is None else self.geometric
 
     def roof_mask(self) -> np.ndarray:
-        """The pixels a new roof's extent may take: the mask, and the replaced trees."""
-        return self.mask if self.replaced is None else self.mask | self.replaced
+        """The pixels a new roof's extent may take: the mask less its receded regions, and
+        the replaced trees."""
+        m = self.mask if self.receded is None else self.mask & ~self.receded
+        return m if self.replaced is None else m | self.replaced
 
 
 @dataclass
@@ -439,7 +467,8 @@ class BuildingObjects:
 
 def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRecord], tolerance_px: int = 2,
                      behind: np.ndarray | None = None, occluders: list[Occluder] | tuple = (),
-                     ignore=None, judged_only: bool = False, roof_masks: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     ignore=None, judged_only: bool = False, roof_masks: bool = False,
+                     foot_masks: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Votes ``(N,)`` and mask hits ``(N,)`` of ``points (N, 3)`` over ``views``. T1
     points vote where T1 shows them (depth within 1.5 m + 1 %) and no new structure
     (``occluders``) stands between them and the camera, T2 points where they are not
@@ -447,7 +476,8 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
     function of a view giving ``(N,)`` bool, the points that view does not vote on.
     ``judged_only``: a view votes only where it could tell a change (``ViewRecord.judged``:
     a partner's image reaches the pixel); otherwise wherever it shows the point.
-    ``roof_masks``: a view's mask is ``ViewRecord.roof_mask`` (a new roof's extent)."""
+    ``roof_masks``: a view's mask is ``ViewRecord.roof_mask`` (a new roof's extent);
+    ``foot_masks``: ``ViewRecord.foot_mask`` (a roof point's foot)."""
     import cv2
 
     votes = np.zeros(len(points), np.int32)
@@ -479,7 +509,7 @@ def view_consistency(points: np.ndarray, from_t1: np.ndarray, views: list[ViewRe
             if len(c):
                 seen[c[o.hides(rec.pose.position, points[idx[c]])]] = False
         idx, ui, vi = idx[seen], ui[seen], vi[seen]
-        m = rec.roof_mask() if roof_masks else rec.mask
+        m = rec.roof_mask() if roof_masks else rec.foot_mask() if foot_masks else rec.mask
         if tolerance_px:
             m = cv2.dilate(m.astype(np.uint8), np.ones((2 * tolerance_px + 1,) * 2, np.uint8)) > 0
         votes[idx] += 1
@@ -788,12 +818,13 @@ def refuted_feet(points: np.ndarray, ground: GroundModel, views: list[ViewRecord
     roof would meet the new building, so a view cannot tell a roof's foot (hidden) from
     open ground; one through open air shows the foot of a point a facade's mask pixels put
     in front of the facade (``roof_plane_points``): open ground, unchanged, where a real
-    roof's foot would show its building's base."""
+    roof's foot would show its building's base. With ``params.roof_foot_geometric`` a foot
+    reads masked in the geometric cue's mask only (``ViewRecord.foot_mask``)."""
     roof = RoofCells(points, cell_m)
     feet = points.copy()
     feet[:, 2] = ground.height(points) + params.roof_foot_m
     v, h = view_consistency(feet, np.zeros(len(feet), bool), views, ignore=lambda rec: roof.crossed(rec.pose.position, feet),
-                            judged_only=params.judged_only)
+                            judged_only=params.judged_only, foot_masks=params.roof_foot_geometric)
     return (v >= min(params.min_view_support, len(views))) & (h < params.roof_foot_support * v)
 
 
@@ -921,8 +952,12 @@ def _extract(views: list[ViewRecord], ground: GroundModel, params, stride: int,
                 v, h = view_consistency(R, np.zeros(len(R), bool), views,
                                         judged_only=params.judged_only, roof_masks=True)
                 R = R[(v >= min(params.min_view_support, len(views))) & (h >= params.roof_mask_support * v) & (h >= 1)]
-                if len(R) and params.roof_foot_check:
-                    R = R[~refuted_feet(R, ground, views, params)]
+                for _ in range(params.roof_foot_passes if params.roof_foot_check else 0):
+                    # the points left hide fewer feet from the lines through them: peel again
+                    gone = refuted_feet(R, ground, views, params) if len(R) else np.zeros(0, bool)
+                    R = R[~gone]
+                    if not gone.any():
+                        break
                 if len(R) and buildings is not None:
                     free_roof = R[~buildings.over_others(R, [], radius_m=0.5)]
                     # a mask spilling onto a neighbour's roof must not carry the new roof

@@ -9,7 +9,8 @@ import pytest
 
 from perception.config import DetectionParams
 from perception.detect import hull_silhouettes
-from perception.extract import BuildingObjects, GroundModel, Occluder, ViewRecord, extract_changes, roof_plane_points
+from perception.extract import (BuildingObjects, GroundModel, Occluder, ViewRecord, extract_changes, roof_plane_points,
+                                view_consistency)
 from perception.geometry import Pose
 from perception.render import Renderer
 from perception_scenes import box_corners, box_mesh
@@ -488,3 +489,85 @@ def test_an_excavation_is_marked_and_its_floor_is_not_set_by_noise():
     viewsb = _views(t1b, _silhouette(box_corners(0.0, 0.0, 20.0, 20.0, 15.0)))
     (b,) = extract_changes(viewsb, GroundModel(t1b), DetectionParams(min_cluster_points=10))
     assert b.kind == "removed" and not b.evidence["excavation"]
+
+
+def test_a_pit_beside_a_new_building_gives_its_roof_no_extent():
+    # as above, but the pit is 26 m wide, 5 m east of the building, its floor weakly
+    # textured (a few dug points, 4 m apart, triangulated behind T1: too sparse for the sight
+    # lines to carve the plane), and the recent captures are four nadir views west of it
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 15)
+    pit = np.array([[x, y, z] for x in (15.0, 41.0) for y in (-13.0, 13.0) for z in (-4.0, 0.0)])
+    roof = _roof_grid(-9, 9, -9, 9, 15.0, step=3.0)
+    dug = _roof_grid(16.0, 40.0, -12.0, 12.0, -3.0, step=4.0)
+    poses = [(x, y, 0.0, 0.0) for (x, y) in [(-20.0, -10.0), (-20.0, 10.0), (0.0, -10.0), (0.0, 10.0)]]
+    views = _views(t1, _silhouette(new, pit), poses=poses)
+    for rec in views:  # what each camera triangulated: the roof, and the dug points it sees
+        seen = dug[~_segment_hits_box(rec.pose.position, dug, (-10, -10, 0), (10, 10, 15))]
+        rec.t2_changed = np.concatenate([roof, seen])
+        rec.t2_sign = np.r_[np.ones(len(roof), int), -np.ones(len(seen), int)]
+    ghost = lambda p: (p[:, 0] > 12.0).sum()  # noqa: E731
+    on_roof = lambda p: ((np.abs(p[:, 0]) < 9) & (np.abs(p[:, 1]) < 9)).sum()  # noqa: E731
+
+    def extent():  # the plane points the views support (extract._extract's check)
+        R = roof_plane_points(views, 15.0, roof[:, :2], 12.0)
+        v, h = view_consistency(R, np.zeros(len(R), bool), views, roof_masks=True)
+        return R[(v >= 2) & (h >= 0.8 * v) & (h >= 1)]
+
+    before = extent()
+    assert ghost(before) > 50  # the pit's pixels on the roof plane, supported
+    for rec in views:
+        rec.receded = rec.receded_regions(min_points=5, max_front=0.2)
+    # the two views over the building see it and the pit apart; from the two further west,
+    # the building's silhouette joins the pit's: one region, mostly in front, not receded
+    assert [rec.receded is not None for rec in views] == [False, False, True, True]
+    after = extent()
+    assert ghost(after) == 0
+    assert on_roof(after) == on_roof(before) > 500  # the roof's own pixels stay
+
+
+def test_receded_regions_are_the_mask_components_behind_t1():
+    from perception.detect import receded_regions
+
+    mask = np.zeros((60, 90), bool)
+    mask[5:25, 5:25] = True     # a pit: points behind T1
+    mask[5:25, 35:55] = True    # a new roof: points in front
+    mask[35:55, 5:25] = True    # a replacement: both
+    mask[35:55, 60:80] = True   # no points at all
+    grid = lambda u0, v0, n=4: np.array([[u0 + 4 * i, v0 + 4 * j] for i in range(n) for j in range(n)], float)  # noqa: E731
+    behind = np.concatenate([grid(7, 7), grid(7, 37, 3)])
+    front = np.concatenate([grid(37, 7), grid(7, 37, 3), [[np.nan, np.nan], [500.0, 5.0]]])
+    r = receded_regions(mask, front, behind)
+    assert r[5:25, 5:25].all() and r.sum() == 400  # only the pit
+    assert not receded_regions(mask, front, behind[:4], min_points=5).any()  # too few points
+    assert receded_regions(mask, front, behind, max_front=0.5)[35:55, 5:25].all()  # half and half
+
+
+def test_a_shadow_in_the_mask_keeps_a_ghost_strip_unless_the_foot_check_reads_the_geometric_cue():
+    """As above, and the building's shadow falls west of it, where the strip lies: the
+    appearance cue extended the fused mask over that ground (its look changed, its
+    geometry did not), so the strip's feet read masked. Read in the geometric cue's mask
+    (``roof_foot_geometric``), they are open ground again; the shadow's own pixels put
+    more points on the plane, further out, which hide the feet nearer the wall from the
+    lines through them, so the check takes a second round (``roof_foot_passes``)."""
+    t1 = box_mesh([])
+    new = box_corners(0, 0, 20, 20, 25)
+    shadow = box_corners(-15.0, 0.0, 10.0, 20.0, 0.5)  # x -20..-10, on the ground
+    roof = _roof_grid(-8, 8, -8, 8, 25.0)
+    west = [(-45.0, -12.0, 90.0, 30.0), (-45.0, 12.0, 90.0, 30.0), (-35.0, 0.0, 90.0, 30.0), (-40.0, 0.0, 0.0, 0.0)]
+    views = _views(t1, _silhouette(new, shadow), t2_changed=roof, poses=west)
+    for rec in views:  # the geometric cue: the building alone
+        rec.geometric = _silhouette(new)(rec.pose) & np.isfinite(rec.depth)
+    ground = GroundModel(t1)
+    lo, on_roof = {}, {}
+    for geometric, passes in [(False, 3), (True, 1), (True, 3)]:
+        params = DetectionParams(min_cluster_points=10, roof_foot_geometric=geometric, roof_foot_passes=passes)
+        (c,) = extract_changes(views, ground, params)
+        top = c.points[c.points[:, 2] > 20.0]
+        lo[geometric, passes] = float(top[:, 0].min())
+        on_roof[geometric, passes] = int(((np.abs(top[:, 0]) < 8) & (np.abs(top[:, 1]) < 8)).sum())
+        assert c.kind == "added" and top[:, 0].max() > 8.0
+    assert lo[False, 3] < -19.0  # the strip stays, out over the shadow
+    assert -17.0 < lo[True, 1] < -13.0  # its outer part goes
+    assert lo[True, 3] > -11.5
+    assert on_roof[False, 3] == on_roof[True, 3] > 250  # the roof is kept

@@ -170,3 +170,69 @@ def test_roof_points_past_the_site_are_left_out_before_the_trim():
     assert inside.points[:, 0].min() > -13.5 and inside.hull_vertices[:, 0].min() > -13.5
     assert plain.points[:, 0].min() < -27.0  # the cells past the edge are never refuted
     assert inside.volume < 0.8 * plain.volume
+
+
+def _hidden_from(C: np.ndarray, pose: Pose, box=((-10.0, -8.0, 0.0), (10.0, 8.0, 15.0))) -> np.ndarray:
+    """``(h, w) bool``: the pixels of ``pose`` whose ground point (T1: the plane z = 0) the
+    camera at ``C`` sees through the new building ``box``: a dense check against that
+    partner finds them inconsistent (it shows the building where T1 predicts ground)."""
+    h, w = SHAPE
+    uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    d = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], -1) @ pose.rotation.T
+    t = -pose.position[2] / np.where(d[..., 2] < -1e-9, d[..., 2], -1e-9)
+    X = pose.position + t[..., None] * d  # the ground point of each pixel
+    seg = X - C
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (np.asarray(box[0]) - C) / seg
+        t1 = (np.asarray(box[1]) - C) / seg
+    tmin = np.nanmax(np.minimum(t0, t1), axis=-1)
+    tmax = np.nanmin(np.maximum(t0, t1), axis=-1)
+    return (tmax >= tmin) & (tmax > 0) & (tmin < 1) & (d[..., 2] < 0)
+
+
+def test_feet_a_partner_saw_through_the_building_do_not_keep_a_ghost():
+    from dataclasses import replace
+
+    # each capture was compared with a camera 75 m east or west of it (every other one);
+    # a partner east of the building sees the ground by its west wall through the
+    # building, so the capture's mask holds a band of that ground -- the ghost's feet
+    ground, scene, views = _flight()
+    for i, fv in enumerate(views):
+        C = fv.pose.position
+        partner = C + [75.0 if i % 2 else -75.0, 0.0, 0.0]
+        mask = _silhouette(fv.pose) | _hidden_from(partner, fv.pose)
+        views[i] = FlightView.of(fv.view_id, fv.pose, mask, None, ~mask, partners=partner)
+    roof = _columns(-10, 10, -8, 8, 15.0)
+    ghost = _columns(-17, -10, -8, 8, 15.0)
+    pts = np.vstack([roof, ghost])
+    blind = trim_roof(pts, ground, views, K, scene, params=RoofTrimParams(partner_sight=False))
+    trim = trim_roof(pts, ground, views, K, scene)
+    # counting the votes of captures whose partner saw a foot through the building, the
+    # band's feet read masked in half of them: most of it stays
+    assert blind.trimmed <= 2 * 16
+    assert trim.trimmed >= 2 * 16 + blind.trimmed and not trim.reverted
+    keep = trim.keeps(pts)
+    assert keep[: len(roof)].all() and keep[len(roof):].mean() < 0.55
+    # views that kept no partners vote as before
+    views = [replace(fv, partners=None) for fv in views]
+    assert trim_roof(pts, ground, views, K, scene).trimmed == blind.trimmed
+
+
+def test_a_shadow_the_appearance_cue_masked_does_not_keep_a_ghost():
+    # the new building's shadow falls on the ground west of it, where the ghost band lies;
+    # in every other capture the appearance cue extended the mask over it (the dense check
+    # verified nothing there), in the others the dense check verified it unchanged
+    shadow = box_corners(-14.0, 0.0, 8.0, 16.0, 0.5)  # x -18..-10, on the ground
+    ground, scene, views = _flight()
+    for i, fv in enumerate(views):
+        geometric = _silhouette(fv.pose)
+        mask = geometric | (_silhouette(fv.pose, shadow) if i % 2 else np.zeros(SHAPE, bool))
+        views[i] = FlightView.of(fv.view_id, fv.pose, mask, None, ~mask, geometric=geometric)
+    roof = _columns(-10, 10, -8, 8, 15.0)
+    pts = np.vstack([roof, _columns(-17, -10, -8, 8, 15.0)])
+    fused = trim_roof(pts, ground, views, K, scene, params=RoofTrimParams(geometric_feet=False))
+    trim = trim_roof(pts, ground, views, K, scene)
+    assert fused.trimmed == 0  # the band's feet masked in half the votes: it stays
+    assert trim.trimmed >= 5 * 16 and not trim.reverted  # all but the metre or two by the wall
+    keep = trim.keeps(pts)
+    assert keep[: len(roof)].all() and keep[len(roof):].mean() < 0.3

@@ -64,10 +64,11 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     props = [f["properties"] for f in json.loads((out / "changes.geojson").read_text())["features"]]
     assert all(p["confirmation"]["kept"] and p["confirmation"]["voted"] >= 10 for p in props)
     # the new box stands clear of T1's building: its footprint is the octagon in the grid
-    # of that building's walls (perception.footprint), no smaller than its evidence's hull
+    # of that building's walls (perception.footprint), about its evidence's hull in size
+    # (the octagon bounds the points' 1st-99th percentiles: a few stray points left out)
     added = [p for p in props if p["kind"] == "added"]
     assert added and all(p["footprint"]["shape"] == "octagon" and abs(p["footprint"]["grid_deg"]) < 1.0
-                         and p["volume_m3"] >= p["footprint"]["hull_volume_m3"] for p in added)
+                         and p["volume_m3"] >= 0.9 * p["footprint"]["hull_volume_m3"] for p in added)
     # the flight's roof trim looked at it (perception.confirm.trim_roof), and the report says what the checks did
     assert all(p["roof_trim"]["cells"] >= 20 and not p["roof_trim"]["reverted"] for p in added)
     page = (out / "report.html").read_text()
