@@ -328,8 +328,8 @@ def foot_votes(feet: np.ndarray, roof, views: list[FlightView], K: np.ndarray, s
     hits = np.zeros(len(F), np.int32)
     verified = np.zeros(len(F), np.int32)
 
-    def clear(C, X):  # sight lines from C to X through open air (not the roof, no occluder)
-        ok = ~roof.crossed(C, X)
+    def unhidden(C, X):  # the sight lines from C to X no other area's new structure hides
+        ok = np.ones(len(X), bool)
         for o in occluders:
             ok &= ~o.hides(C, X)
         return ok
@@ -342,14 +342,9 @@ def foot_votes(feet: np.ndarray, roof, views: list[FlightView], K: np.ndarray, s
                                skip=lambda i, C=C: roof.crossed(C, F[i]))
         if not len(idx):
             continue
-        vis = np.ones(len(idx), bool)
-        for o in occluders:
-            vis &= ~o.hides(C, F[idx])
+        vis = unhidden(C, F[idx])
         if params.partner_sight and fv.partners is not None and len(fv.partners):
-            seen = np.zeros(len(idx), bool)
-            for Cp in fv.partners:
-                seen |= clear(Cp, F[idx])
-            vis &= seen
+            vis &= np.any([~roof.crossed(Cp, F[idx]) & unhidden(Cp, F[idx]) for Cp in fv.partners], axis=0)
         idx, ui, vi = idx[vis], ui[vis], vi[vis]
         m = _dilate(fv.geometric() if params.geometric_feet else fv.mask(), params.dilate_px)[vi, ui]
         votes[idx] += 1
