@@ -548,10 +548,11 @@ class ChangePerception:
         record = ViewRecord(frame.view_id, pose, self.K_s, fused, r1.depth, cpts, csign,
                             np.concatenate(same_pts) if same_pts else np.zeros((0, 3)), r1.label,
                             judged, np.concatenate(swept) if swept else np.zeros((0, 3)), replaced)
+        geometric = gmask & ~dont  # the fused mask before the appearance cue extended it
         if p.roof_skips_receded:
             record.receded = record.receded_regions(p.receded_min_points, p.receded_max_front)
         if p.roof_foot_geometric:
-            record.geometric = gmask & ~dont
+            record.geometric = geometric
         # 3D change extraction over the recent views (this one included)
         t0 = time.perf_counter()
         recent = [f.record for f in self.frames[-(p.recent_views - 1):]] + [record] if p.recent_views > 1 else [record]
@@ -569,7 +570,7 @@ class ChangePerception:
         if judged.any():  # a capture that compared nothing cannot vote
             self.flight_views.append(FlightView.of(frame.view_id, pose, record.mask, judged, consistent,
                                                    np.array([q.position for q in partners]).reshape(-1, 3),
-                                                   gmask & ~dont))
+                                                   geometric))
         if p.new_structure_occludes:
             self.occluders = remember_occluders(self.occluders, new_structure_occluders(clusters, p.min_roof_points))
         if len(self.frames) > self.history:
