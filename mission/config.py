@@ -149,6 +149,12 @@ class PerceptionConfig(StrictModel):
     roof_trim: bool = Field(True, description="at the end of a flight every capture votes on the feet of a new "
                             "building's roof cells; edge cells whose feet captures show unmasked, and verified "
                             "unchanged against T1, are trimmed off its hull (perception.confirm.trim_roof)")
+    wall_fit: bool = Field(True, description="each reported hull that holds T1 buildings (a completed removal or "
+                           "modification) is fitted to them (perception.walls): cut at their wall planes (the median of "
+                           "each wall's points, not the reconstruction's wobble crest) and where a raised top spills "
+                           "past them; a raised building's plan lifted to its new roof; a removal cut at the old top")
+    wall_raise_m: float = Field(2.0, ge=0, description="wall fit: structure this far above a T1 building's top is a "
+                                "raise (past its walls: the raise's spill, cut at the wall)")
     site_clip: bool = Field(True, description="each reported hull is cut to the site's plan (the convex hull of "
                             "T1's vertices in x, y): nothing past the reconstruction's edge can be compared with T1")
     flight_confirmation: bool = Field(True, description="at the end of a flight every capture votes on each change "

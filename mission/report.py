@@ -134,6 +134,14 @@ def change_checks(props: dict) -> str:
         out.append(f"roof trimmed by the flight: {t['area_m2']:.0f} m² ({t['trimmed']} of {t['cells']} cells at "
                    f"{t['height_m']:.1f} m)" if t.get("trimmed") else
                    (f"roof trim reverted ({t['cells']} cells)" if t.get("reverted") else "roof trim: nothing to trim"))
+    w = props.get("walls")
+    if w:
+        fit = [f"cut at {w['walls']} wall planes of {w['buildings']} T1 building(s)"]
+        if w.get("raised_to_m"):
+            fit.append("raised plan lifted to " + ", ".join(f"{h:.1f}" for h in w["raised_to_m"]) + " m")
+        if w.get("ceiling_m") is not None:
+            fit.append(f"cut at the old top, {w['ceiling_m']:.1f} m")
+        out.append("; ".join(fit) + f" (hull before {w['volume_before_m3']:.0f} m³)")
     return "; ".join(out)
 
 

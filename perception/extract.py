@@ -312,6 +312,7 @@ class BuildingObjects:
 
         sel = np.flatnonzero(mesh.face_labels == LABEL_ID["building"])
         self.points = np.zeros((0, 3))
+        self.normals = np.zeros((0, 3))  # unit normal of each point's face (perception.walls)
         self.group = np.zeros(0, np.int64)
         self.tree = None
         self.merged = False
@@ -340,10 +341,11 @@ class BuildingObjects:
         per_object = np.bincount(owner - owner.min())
         self.merged = bool(len(owner) and (per_object[owner - owner.min()] >= merged_pieces).mean() > 0.5)
         self.points = pts
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.normals = n[fi]
         if self.merged:
-            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            nz = n[:, 2] / np.maximum(np.linalg.norm(n, axis=1), 1e-12)
-            self.group = roof_segments(pts, grp, nz[fi])
+            self.group = roof_segments(pts, grp, n[fi, 2])
         else:
             self.group = building_units(pts, grp)
         self.tree = cKDTree(self.points)

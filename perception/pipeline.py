@@ -229,6 +229,50 @@ class ChangePerception:
                                history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
         return out
 
+    def fit_to_walls(self, targets: list, raise_m: float = 2.0, tolerance_m: float = 1.0,
+                     min_held: float = 0.8, min_points: int = 50, ceiling_m: float = 0.5,
+                     min_cover: float = 0.3) -> list:
+        """``targets`` (``perception.track.Target``) with each hull fitted to the T1
+        buildings it holds (at least ``min_held`` of a building's ``min_points`` or more
+        points inside the hull; ``perception.walls.fit_hull``): cut at their wall planes, a
+        raised building's plan lifted to its new roof, a removal cut ``ceiling_m`` over the
+        old top. The fit is recorded in ``Target.walls``; a hull nothing changes as it is."""
+        from dataclasses import replace
+
+        from scipy.spatial import ConvexHull, QhullError
+
+        from perception.track import convex_hull
+        from perception.walls import fit_hull, walls_of
+
+        b = self.buildings
+        if b is None or not len(b.points):
+            return list(targets)
+        out = []
+        for t in targets:
+            try:
+                eq = ConvexHull(t.hull_vertices).equations
+            except (QhullError, ValueError):
+                out.append(t)
+                continue
+            lo, hi = t.hull_vertices.min(axis=0), t.hull_vertices.max(axis=0)
+            near = np.flatnonzero(((b.points >= lo) & (b.points <= hi)).all(axis=1))
+            inside = near[(b.points[near] @ eq[:, :3].T + eq[:, 3] <= 0.0).all(axis=1)]
+            held = []
+            for g, n_in in zip(*np.unique(b.group[inside], return_counts=True)):
+                m = b.group == g
+                if m.sum() >= min_points and n_in >= min_held * m.sum():
+                    held.append((b.points[m], walls_of(b.points[m], b.normals[m])))
+            fit = fit_hull(t.hull_vertices, t.points, t.core, t.kind, held, tolerance_m=tolerance_m,
+                           raise_m=raise_m, ceiling_m=ceiling_m, min_cover=min_cover)
+            if fit is None:
+                out.append(t)
+                continue
+            V, F, vol = convex_hull(fit.vertices)
+            out.append(replace(t, hull_vertices=V, hull_faces=F, volume=vol, walls=fit.as_dict(len(held), t.volume),
+                               history=t.history + [f"hull fitted to {len(held)} T1 building(s) ({fit.walls} walls): "
+                                                    f"{t.volume:.0f} -> {vol:.0f} m^3"]))
+        return out
+
     def site_plan(self):
         """The site's plan (``perception.site.SitePlan``: the convex hull of T1's vertices
         in x, y), built once."""

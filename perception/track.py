@@ -82,6 +82,10 @@ class Target:
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
+    walls: dict | None = None
+    """the reported hull's fit to the T1 buildings it holds (``perception.walls.WallFit``),
+    when it changed it: ``{'walls', 'buildings', 'volume_before_m3'[, 'ceiling_m'][,
+    'raised_to_m']}``"""
     site_clip: dict | None = None
     """the cut of the reported hull to the site's plan (``perception.site``), when it cut:
     ``{'outside_m', 'volume_before_m3'}``"""
@@ -101,6 +105,8 @@ class Target:
             out["footprint"] = dict(self.footprint)
         if self.trim is not None:
             out["roof_trim"] = dict(self.trim)
+        if self.walls is not None:
+            out["walls"] = dict(self.walls)
         if self.site_clip is not None:
             out["site_clip"] = dict(self.site_clip)
         return out
@@ -259,6 +265,8 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     shape = getattr(config, "new_building_footprint", "hull")
     if perception is not None and shape in ("rectangle", "octagon") and hasattr(perception, "footprint_of"):
         out = [regular_footprint(t, perception.footprint_of(t, shape=shape), shape) for t in out]
+    if perception is not None and getattr(config, "wall_fit", False) and hasattr(perception, "fit_to_walls"):
+        out = perception.fit_to_walls(out, raise_m=float(getattr(config, "wall_raise_m", 2.0)))
     if perception is not None and getattr(config, "site_clip", False) and hasattr(perception, "clip_to_site"):
         out = perception.clip_to_site(out, min_volume_m3=config.min_change_volume_m3)
     return out

@@ -65,3 +65,38 @@ def box_mesh(boxes, size: float = 160.0, seed: int = 3, jitter: float = 0.0) -> 
 def box_corners(cx: float, cy: float, sx: float, sy: float, h: float) -> np.ndarray:
     """``(8, 3)`` corners of a box ``(cx, cy, sx, sy, h)`` standing on z = 0."""
     return np.array([[cx + a * sx / 2, cy + b * sy / 2, z] for a in (-1, 1) for b in (-1, 1) for z in (0.0, h)])
+
+
+def wobbly_box_mesh(boxes, amplitude_m: float = 0.4, edge_m: float = 1.5, size: float = 160.0,
+                    seed: int = 3) -> Mesh:
+    """``box_mesh(boxes)`` with the buildings subdivided to ``edge_m`` and displaced by a
+    smooth field of about ``amplitude_m`` (the same at coincident points, as a
+    photogrammetric T1's wobble: ``mission.world.synth._reconstruct``)."""
+    import trimesh
+
+    m = box_mesh(boxes, size=size, seed=seed)
+    bsel = m.face_labels == LABEL_ID["building"]
+    keep = m.faces[~bsel]
+    v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces[bsel], edge_m)
+    rng = np.random.default_rng(seed + 11)
+    k = rng.uniform(0.5, 1.2, (3, 3)) * (2 * np.pi / 9.0)
+    ph = rng.uniform(0, 2 * np.pi, (3, 3))
+    d = np.stack([sum(np.sin(v @ k[a] * (j + 1) / 2.0 + ph[a, j]) for j in range(3)) / 3.0 for a in range(3)], axis=1)
+    v = v + amplitude_m * d / max(float(np.abs(d).max()), 1e-9)
+    nv = len(m.vertices)
+    # each subdivided face keeps its box as its source object (box i is object i + 1)
+    centroid = v[f].mean(axis=1)
+    owner = np.zeros(len(f), np.int32)
+    for i, b in enumerate(boxes):
+        cx, cy, sx, sy = b[:4]
+        owner[(np.abs(centroid[:, 0] - cx) <= sx / 2 + 1.0) & (np.abs(centroid[:, 1] - cy) <= sy / 2 + 1.0)] = i + 1
+    verts = np.concatenate([m.vertices, v])
+    faces = np.concatenate([keep, f + nv]).astype(np.int32)
+    labels = np.concatenate([m.face_labels[~bsel], np.full(len(f), LABEL_ID["building"], np.int8)])
+    uv = np.concatenate([m.uv, np.stack([(v[:, 0] + 0.37 * v[:, 2]) / size + 0.5,
+                                         (v[:, 1] + 0.61 * v[:, 2]) / size + 0.5], axis=1).astype(np.float32)])
+    return Mesh(vertices=verts, faces=faces, face_labels=labels,
+                face_material=np.concatenate([m.face_material[~bsel], np.ones(len(f), np.int32)]), uv=uv,
+                vertex_colors=np.ones((len(verts), 4), np.float32), materials=m.materials,
+                face_object=np.concatenate([m.face_object[~bsel], owner]).astype(np.int32),
+                object_names=m.object_names)
