@@ -149,6 +149,12 @@ class PerceptionConfig(StrictModel):
     roof_trim: bool = Field(True, description="at the end of a flight every capture votes on the feet of a new "
                             "building's roof cells; edge cells whose feet captures show unmasked, and verified "
                             "unchanged against T1, are trimmed off its hull (perception.confirm.trim_roof)")
+    roof_growth: bool = Field(True, description="at the end of a flight every capture votes on the plan cells "
+                              "around a new building's footprint at its roof's height; cells connected to it that "
+                              "are masked in at least roof_growth_fraction of the footprint's median share join the "
+                              "roof, and the footprint is drawn again (perception.roof_extent)")
+    roof_growth_fraction: float = Field(0.7, gt=0, le=1, description="roof growth: the share of a cell's votes that "
+                                        "must hit, as a fraction of the footprint's own median share")
     wall_fit: bool = Field(True, description="each reported hull that holds T1 buildings (a completed removal or "
                            "modification) is fitted to them (perception.walls): cut at their wall planes (the median of "
                            "each wall's points, not the reconstruction's wobble crest) and where a raised top spills "

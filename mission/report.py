@@ -134,6 +134,10 @@ def change_checks(props: dict) -> str:
         out.append(f"roof trimmed by the flight: {t['area_m2']:.0f} m² ({t['trimmed']} of {t['cells']} cells at "
                    f"{t['height_m']:.1f} m)" if t.get("trimmed") else
                    (f"roof trim reverted ({t['cells']} cells)" if t.get("reverted") else "roof trim: nothing to trim"))
+    g = props.get("roof_growth")
+    if g:
+        out.append(f"roof grown by the flight: {g['area_added_m2']:.0f} m² (cells masked in {g['threshold']:.2f} "
+                   f"of their votes or more)")
     w = props.get("walls")
     if w:
         fit = [f"cut at {w['walls']} wall planes of {w['buildings']} T1 building(s)"]

@@ -186,7 +186,7 @@ class ChangePerception:
             return octagonal_footprint(target.hull_vertices, theta, points=target.points), theta, strength
         return rectangular_footprint(target.hull_vertices, theta), theta, strength
 
-    def trim_roofs(self, targets: list, params=None, within_site: bool = False) -> list:
+    def trim_roofs(self, targets: list, params=None, within_site: bool = False, only: set | None = None) -> list:
         """``targets`` (``perception.track.Target``) with the roof cells of each new
         building clear of T1's buildings that the flight's captures show to be open ground
         trimmed off (``perception.confirm.trim_roof``; the other areas' new structure hides
@@ -196,7 +196,8 @@ class ChangePerception:
         first. They are roof pixels back-projected where T1 has nothing: no capture can
         verify their feet, so the trim never peels them, and the footprint drawn next would
         reach out to them (the demo's added building, 7 m from the site's west
-        edge: IoU 0.626 -> 0.723 on the same frames)."""
+        edge: IoU 0.626 -> 0.723 on the same frames). ``only``: the indices of the targets
+        to trim (the others as they are)."""
         from dataclasses import replace
 
         from perception.confirm import RoofTrimParams, trim_roof
@@ -206,7 +207,7 @@ class ChangePerception:
         occ = area_occluders(targets)
         out = []
         for i, t in enumerate(targets):
-            if not self.stands_clear(t):
+            if (only is not None and i not in only) or not self.stands_clear(t):
                 out.append(t)
                 continue
             if within_site:
@@ -227,6 +228,54 @@ class ChangePerception:
             out.append(replace(t, points=pts, hull_vertices=V, hull_faces=F, volume=vol,
                                core=core[trim.keeps(core)] if len(core) else core, trim=trim.as_dict(),
                                history=t.history + [f"roof trimmed by the flight: {trim.trimmed} of {trim.cells} cells"]))
+        return out
+
+    def grow_roofs(self, targets: list, shape: str = "octagon", params=None, trim: bool = True,
+                   within_site: bool = False) -> list:
+        """``targets`` (``perception.track.Target``) with each new building's roof (one with
+        a ``footprint``: standing clear of T1's buildings) grown by the flight's votes
+        (``perception.roof_extent.grow_roof``, seeded with its footprint's plan, at its top;
+        not into the other areas' plans; the other areas' new structure hides what lies
+        behind it), trimmed again by the flight (``trim_roofs``, with ``trim``: the votes
+        also grow a roof into its facades' and its shadow's ghosts, which the trim's foot
+        votes peel) and its footprint drawn again (``footprint_of``); the growth recorded in
+        ``Target.growth``; the others, and a roof that did not grow, as they are."""
+        from dataclasses import replace
+
+        import shapely.geometry as sg
+
+        from perception.roof_extent import RoofGrowthParams, grow_roof
+        from perception.track import convex_hull, regular_footprint
+
+        params = params or RoofGrowthParams()
+        occ = area_occluders(targets)
+        plans = [sg.MultiPoint(t.hull_vertices[:, :2]).convex_hull if len(t.hull_vertices) >= 3 else None for t in targets]
+        out, grown = list(targets), []
+        for i, t in enumerate(targets):
+            if t.footprint is None or t.footprint.get("shape") not in ("rectangle", "octagon") or plans[i] is None \
+                    or plans[i].geom_type != "Polygon":
+                continue
+            V = t.hull_vertices
+            z0, z1 = float(V[:, 2].min()), float(V[:, 2].max())
+            others = [np.asarray(p.exterior.coords)[:-1] for j, p in enumerate(plans)
+                      if j != i and p is not None and p.geom_type == "Polygon"]
+            growth = grow_roof(np.asarray(plans[i].exterior.coords)[:-1], z1, self.flight_views, self.K_s, self.scene,
+                               [o for a, o in occ if a != i], params, others=others)
+            if growth is None or not growth.added:
+                continue
+            cells = growth.cells
+            P = np.vstack([np.c_[cells, np.full(len(cells), z1)], np.c_[cells, np.full(len(cells), z0)]])
+            W, F, vol = convex_hull(np.vstack([V, P]))
+            out[i] = replace(t, points=np.vstack([t.points, P]), hull_vertices=W, hull_faces=F, volume=vol,
+                             growth=growth.as_dict(params.cell_m),
+                             history=t.history + [f"roof grown by the flight: {growth.added} cells "
+                                                  f"(share >= {growth.threshold:.2f})"])
+            grown.append(i)
+        if grown and trim:
+            out = self.trim_roofs(out, within_site=within_site, only=set(grown))
+        for i in grown:
+            box = self.footprint_of(out[i], shape=shape)
+            out[i] = regular_footprint(out[i], box, shape) if box is not None else targets[i]
         return out
 
     def fit_to_walls(self, targets: list, raise_m: float = 2.0, tolerance_m: float = 1.0,

@@ -82,6 +82,9 @@ class Target:
     excavation: bool = False
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
+    growth: dict | None = None
+    """the flight's growth of its roof (``perception.roof_extent.RoofGrowth.as_dict``), when it
+    grew"""
     walls: dict | None = None
     """the reported hull's fit to the T1 buildings it holds (``perception.walls.WallFit``),
     when it changed it: ``{'walls', 'buildings', 'volume_before_m3'[, 'ceiling_m'][,
@@ -105,6 +108,8 @@ class Target:
             out["footprint"] = dict(self.footprint)
         if self.trim is not None:
             out["roof_trim"] = dict(self.trim)
+        if self.growth is not None:
+            out["roof_growth"] = dict(self.growth)
         if self.walls is not None:
             out["walls"] = dict(self.walls)
         if self.site_clip is not None:
@@ -265,6 +270,14 @@ def reported_targets(tracker: "TargetTracker", config, perception=None) -> list[
     shape = getattr(config, "new_building_footprint", "hull")
     if perception is not None and shape in ("rectangle", "octagon") and hasattr(perception, "footprint_of"):
         out = [regular_footprint(t, perception.footprint_of(t, shape=shape), shape) for t in out]
+    if (perception is not None and shape in ("rectangle", "octagon") and getattr(config, "roof_growth", False)
+            and hasattr(perception, "grow_roofs")):
+        from perception.roof_extent import RoofGrowthParams
+
+        out = perception.grow_roofs(out, shape=shape,
+                                    params=RoofGrowthParams(fraction=float(getattr(config, "roof_growth_fraction", 0.7))),
+                                    trim=bool(getattr(config, "roof_trim", False)),
+                                    within_site=bool(getattr(config, "site_clip", False)))
     if perception is not None and getattr(config, "wall_fit", False) and hasattr(perception, "fit_to_walls"):
         out = perception.fit_to_walls(out, raise_m=float(getattr(config, "wall_raise_m", 2.0)))
     if perception is not None and getattr(config, "site_clip", False) and hasattr(perception, "clip_to_site"):
