@@ -145,23 +145,21 @@ def test_a_removal_is_cut_at_its_buildings_top_unless_much_of_its_evidence_stand
     P = cp.buildings.points[m]
     top = float(P[:, 2].max())
     rng = np.random.default_rng(5)
+
+    def removal_with(over: np.ndarray) -> Target:
+        """A removal of the building, its evidence a sample of its points and ``over``."""
+        X = np.vstack([P, over])
+        V, F, vol = convex_hull(X)
+        return Target(points=X, hull_vertices=V, hull_faces=F, kind="removed", volume=vol,
+                      core=np.vstack([P[:: max(1, len(P) // 300)], over]))
+
     # a dozen points triangulated 6 m over the cleared lot
-    ghosts = np.c_[rng.uniform(-8, 8, (12, 2)), np.full(12, top + 6.0)]
-    core = np.vstack([P[:: max(1, len(P) // 300)], ghosts])
-    X = np.vstack([P, ghosts])
-    V, F, vol = convex_hull(X)
-    removal = Target(points=X, hull_vertices=V, hull_faces=F, kind="removed", volume=vol, core=core)
-    cut = cp.fit_to_walls([removal])[0]
+    cut = cp.fit_to_walls([removal_with(np.c_[rng.uniform(-8, 8, (12, 2)), np.full(12, top + 6.0)])])[0]
     assert cut.walls["ceiling_m"] == pytest.approx(top + 0.5, abs=0.01)
     assert cut.hull_vertices[:, 2].max() <= top + 0.51
     # a raise read as a removal (its old roof hidden under the new top): a third of the
     # evidence stands over the roof, which keeps its height
-    new_top = np.c_[rng.uniform(-9, 9, (200, 2)), np.full(200, top + 8.0)]
-    core = np.vstack([P[:: max(1, len(P) // 300)], new_top])
-    X = np.vstack([P, new_top])
-    V, F, vol = convex_hull(X)
-    raised = Target(points=X, hull_vertices=V, hull_faces=F, kind="removed", volume=vol, core=core)
-    kept = cp.fit_to_walls([raised])[0]
+    kept = cp.fit_to_walls([removal_with(np.c_[rng.uniform(-9, 9, (200, 2)), np.full(200, top + 8.0)])])[0]
     assert "ceiling_m" not in (kept.walls or {})
     assert kept.hull_vertices[:, 2].max() > top + 7.9
 
