@@ -39,7 +39,6 @@ class RoofGrowthParams:
     clearance_m: float = 2.5
     max_range_m: float = 400.0
     below_top_m: float = 0.3
-    geometric: bool = False
     other_margin_m: float = 2.0
 
 
@@ -80,7 +79,7 @@ def roof_votes(points: np.ndarray, views: list, K: np.ndarray, scene, occluders:
             vis &= ~o.hides(C, P[idx])
         idx, ui, vi = idx[vis], ui[vis], vi[vis]
         votes[idx] += 1
-        hits[idx] += (fv.geometric() if params.geometric else fv.mask())[vi, ui]
+        hits[idx] += fv.mask()[vi, ui]
     return votes, hits
 
 

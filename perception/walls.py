@@ -190,8 +190,13 @@ def _over(P: np.ndarray, X: np.ndarray, raise_m: float):
     return plan, over
 
 
+RAISE_SHARE = 0.1
+"""The share of a change's evidence standing over a T1 building's top that makes it a raise
+(``raised_top``), and under which a removal's points over the top are ghosts (``fit_hull``)."""
+
+
 def raised_top(P: np.ndarray, points: np.ndarray, core: np.ndarray, raise_m: float = 2.0,
-               min_share: float = 0.1, min_cover: float = 0.3, min_points: int = 10) -> float | None:
+               min_share: float = RAISE_SHARE, min_cover: float = 0.3, min_points: int = 10) -> float | None:
     """The height of a raise over T1 building ``P (M, 3)``, or None: at least
     ``min_share`` of the change's evidence ``core`` standing in its plan ``raise_m`` over its
     top, and the plan hull of its ``points`` there (``min_points`` or more) covering
@@ -241,12 +246,10 @@ def fit_hull(hull_vertices: np.ndarray, points: np.ndarray, core: np.ndarray, ki
     ceiling = None
     if kind == "removed" and not raised:
         top = max(float(P[:, 2].max()) for P, _ in held)
-        over = np.zeros(len(core), bool)
-        for P, _ in held:
-            over |= core[:, 2] > float(P[:, 2].max()) + raise_m
+        over = np.any([_over(P, core, raise_m)[1] for P, _ in held], axis=0)
         # a few points over the roof are ghosts over the cleared lot; many are a raise the
         # evidence mistook for a removal (its old roof hidden under the new top)
-        if float(V[:, 2].max()) > top + ceiling_m and over.mean() < 0.1:
+        if float(V[:, 2].max()) > top + ceiling_m and over.mean() < RAISE_SHARE:
             ceiling = top + ceiling_m
     if not cuts and ceiling is None and not raised:
         return None
