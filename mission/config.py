@@ -92,6 +92,10 @@ class PerceptionConfig(StrictModel):
                                   "pair's points that must fit T1")
     change_one_sided: float = Field(0.8, gt=0.5, le=1, description="with align_on_unchanged: the least share of "
                                     "the points off T1 that lie more than 3 m on one side of it")
+    change_fallback: float | None = Field(0.9, gt=0.5, le=1, description="with align_on_unchanged: a pair that "
+                                          "fails change_one_sided is aligned as a fallback when this share of its "
+                                          "points more than 3 m off T1 lies on one side of it; used only by a "
+                                          "capture none of whose pairs aligned otherwise (null: off)")
     min_cluster_points: int = Field(30, ge=1, description="points needed for a change cluster")
     cluster_eps_m: float = Field(3.0, gt=0, description="DBSCAN radius for change clusters")
     min_change_volume_m3: float = Field(150.0, ge=0, description="smaller change clusters are dropped")

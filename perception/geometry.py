@@ -159,12 +159,18 @@ def fit_residuals(scene, S: Similarity, local_points: np.ndarray,
     return dist, ahead
 
 
-def one_sided_share(dist: np.ndarray, ahead: np.ndarray, fit_m: float, off_m: float) -> float:
+def one_sided_share(dist: np.ndarray, ahead: np.ndarray, fit_m: float, off_m: float, near_counts: bool = True) -> float:
     """Of the points off T1 (``dist >= fit_m``, with a T1 surface on their ray), the share
     that lies more than ``off_m`` on the side most of them lie on (in front of T1: new
     structure; behind: structure gone). Change leaves a pair's points off T1 on one side; a
-    wrong alignment scatters them on both, and near it."""
+    wrong alignment scatters them on both, and near it. ``near_counts=False``: of the points
+    clearly off T1 only (more than ``off_m`` in front or behind), the share on one side --
+    ground triangulated at twice a tower roof's range over a short baseline stands 1-3 m off
+    T1 on both sides in a right alignment too (synth 71's 63 m tower: 34-48 such points
+    beside 70-124 on the roof, in pairs 0.5-1.5 m from the true pose)."""
     off = (dist >= fit_m) & np.isfinite(ahead)
+    if not near_counts:
+        off &= np.abs(np.nan_to_num(ahead)) > off_m
     if not off.any():
         return 0.0
     a = ahead[off]
@@ -244,7 +250,7 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
              gnss_sigma_m: tuple[float, float] = (1.0, 1.0), icp_iterations: int = 15, fit_m: float = 1.0,
              min_fit: float = 0.6, min_inliers: int = 40, attitude_sigma_deg: float = 0.5,
              change_min_fit: float | None = None, change_min_points: int = 60, change_one_sided: float = 0.8,
-             change_off_m: float = 3.0) -> TwoView:
+             change_off_m: float = 3.0, change_fallback: float | None = None) -> TwoView:
     """Matched pixels ``x1, x2 (N, 2)`` of two captures with reported poses -> triangulated
     world points aligned to T1 and refined poses (module docstring, steps 1-3).
     ``gnss_sigma_m`` per capture (a capture already refined gets a tighter prior). Raises
@@ -256,7 +262,11 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
     at least ``change_min_fit`` and ``change_min_points`` of the points fit, the attitude
     check holds, and of the points off T1 at least ``change_one_sided`` lie more than
     ``change_off_m`` on one side of it (``one_sided_share``; ``stats['aligned_on']`` then
-    says ``'unchanged part'``). Measured over a 400 m flight's 799 pairs against the true
+    says ``'unchanged part'``). With ``change_fallback`` too, a pair that fails that share
+    but has at least ``change_fallback`` of its points *clearly* off T1 on one side
+    (``one_sided_share(near_counts=False)``) is aligned as a fallback (``aligned_on``
+    ``'fallback'``): the capture uses it only where none of its pairs aligned otherwise
+    (``pipeline.ChangePerception.process``). Measured over a 400 m flight's 799 pairs against the true
     poses (docs/perception.md, "Views dominated by a change"): a new 79 m tower filled the
     views over it, and their pairs fit T1 at 0.2-0.5; the 11 such pairs placed the partner
     1.05 m (median) and 0.62 deg off the truth, against 1.04 m and 0.54 deg for the 594
@@ -306,6 +316,12 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
             if share >= change_one_sided:
                 aligned = True
                 stats["aligned_on"] = "unchanged part"
+            elif change_fallback is not None:
+                clear = one_sided_share(dist, ahead, fit_m, change_off_m, near_counts=False)
+                stats["one_sided_clear"] = round(clear, 3)
+                if clear >= change_fallback:
+                    aligned = True
+                    stats["aligned_on"] = "fallback"
     if not aligned:
         S = init
     P = S.apply(X)

@@ -33,8 +33,8 @@ from perception.extract import (BuildingObjects, ChangeCluster, GroundModel, Occ
                                area_kind, area_occluders, extract_changes, new_structure_occluders,
                                remember_occluders)
 from perception.features import Features, make_matcher, to_gray
-from perception.geometry import (Pose, backproject, photo_consistency, project_points, ray_range_compare, roof_sweep,
-                                stereo_range_compare, two_view)
+from perception.geometry import (Pose, TwoView, backproject, photo_consistency, project_points, ray_range_compare,
+                                roof_sweep, stereo_range_compare, two_view)
 from planning.config import LABEL_ID
 
 __all__ = ["FrameError", "FrameInput", "FrameResult", "ChangePerception", "ChangeCluster", "decode_jpeg"]
@@ -108,6 +108,25 @@ class _Frame:
     refined: bool
     record: ViewRecord
     label: np.ndarray
+
+
+def settle_pairs(pairs: list[TwoView]) -> tuple[TwoView | None, int]:
+    """A capture's aligned pairs: ``(best, dropped)``. A pair aligned only as a fallback
+    (``geometry.two_view``'s ``change_fallback``: a view a tall new building fills) serves a
+    capture none of whose pairs aligned otherwise; beside another aligned pair it is set
+    unaligned (``dropped`` of them) and adds no evidence. ``best``: the aligned pair with the
+    most points fitting T1, whose pose the capture takes (None: none aligned)."""
+    dropped = 0
+    if any(tv.aligned and tv.stats.get("aligned_on") != "fallback" for tv in pairs):
+        for tv in pairs:
+            if tv.aligned and tv.stats.get("aligned_on") == "fallback":
+                tv.aligned = False
+                dropped += 1
+    best = None
+    for tv in pairs:
+        if tv.aligned and (best is None or tv.stats["fitness"] * tv.stats["points"] > best.stats["fitness"] * best.stats["points"]):
+            best = tv
+    return best, dropped
 
 
 class ChangePerception:
@@ -504,7 +523,6 @@ class ChangePerception:
         # rehearsal vs flight, tests)
         cv2.setRNGSeed(int(frame.view_id) % 2_147_483_647)
         partners = self._partners(reported)
-        best = None
         pairs = []
         for fr in partners:
             t0 = time.perf_counter()
@@ -517,15 +535,16 @@ class ChangePerception:
                               icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
                               min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg,
                               change_min_fit=p.change_min_fit if p.align_on_unchanged else None,
-                              change_one_sided=p.change_one_sided)
+                              change_one_sided=p.change_one_sided, change_fallback=p.change_fallback)
             except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
                 stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
                 timings["geometry"] += time.perf_counter() - t0
                 continue
             timings["geometry"] += time.perf_counter() - t0
             pairs.append((fr, tv))
-            if tv.aligned and (best is None or tv.stats["fitness"] * tv.stats["points"] > best.stats["fitness"] * best.stats["points"]):
-                best = tv
+        best, dropped = settle_pairs([tv for _, tv in pairs])
+        if dropped:
+            stats["fallback_dropped"] = dropped
         refined = best is not None
         pose = best.poses[1] if refined else reported
         stats.update({"partners": len(pairs), "aligned": refined})

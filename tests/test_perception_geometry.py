@@ -346,6 +346,55 @@ def test_a_view_a_new_tower_dominates_is_aligned_on_its_unchanged_part():
     assert not mixed.aligned and mixed.stats["one_sided"] < 0.8
 
 
+def test_a_tower_pair_over_noisy_ground_is_aligned_as_a_fallback():
+    """Synth 71's 63 m tower: the ground triangulated at twice the roof's range stands 1-3 m
+    off T1 on both sides, and the pair fails the one-sided share (0.73-0.79 there); of the
+    points clearly off T1 all are on the tower's side, so the fallback aligns it."""
+    x1, x2, a, b, ra, rb, scene = _tower_pair([])
+    ground = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15).points[:, 2] < 2.0
+    rng = np.random.default_rng(0)
+    sel = rng.choice(np.flatnonzero(ground), int(0.4 * ground.sum()), replace=False)
+    noisy = x2.copy()
+    noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))  # 0.7-1.6 m of depth
+    strict = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15)
+    assert not strict.aligned and 0.6 < strict.stats["one_sided"] < 0.8
+    tv = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.9)
+    assert tv.aligned and tv.stats["aligned_on"] == "fallback" and tv.stats["one_sided_clear"] > 0.99
+    assert np.linalg.norm(tv.poses[1].position - b.position) < 0.5 < np.linalg.norm(rb.position - b.position)
+    # a building gone where another stands new: clearly off on both sides, no fallback either
+    mx1, mx2, _, _, _, _, mscene = _tower_pair([(-25, -15, 40, 30, 35)])
+    mixed = two_view(mx1, mx2, K, ra, rb, mscene, change_min_fit=0.15, change_fallback=0.9)
+    assert not mixed.aligned and mixed.stats["one_sided_clear"] < 0.85
+
+
+def test_a_fallback_pair_serves_only_a_capture_with_no_other_aligned_pair():
+    from perception.pipeline import settle_pairs
+
+    x1, x2, a, b, ra, rb, scene = _tower_pair([])
+    ground = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15).points[:, 2] < 2.0
+    rng = np.random.default_rng(0)
+    sel = rng.choice(np.flatnonzero(ground), int(0.4 * ground.sum()), replace=False)
+    noisy = x2.copy()
+    noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))
+
+    def fallback():
+        return two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.9)
+
+    # alone, the fallback is the capture's best pair
+    fb = fallback()
+    best, dropped = settle_pairs([fb])
+    assert best is fb and fb.aligned and dropped == 0
+    # beside a pair on the unchanged part (or a plainly aligned one), it is dropped
+    other = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15)
+    assert other.stats["aligned_on"] == "unchanged part"
+    fb = fallback()
+    best, dropped = settle_pairs([fb, other])
+    assert best is other and not fb.aligned and dropped == 1
+    # nothing aligned: no best
+    plain = two_view(x1, x2, K, ra, rb, scene)
+    assert settle_pairs([plain]) == (None, 0)
+
+
 def test_one_sided_share_counts_the_points_off_t1_on_their_side():
     from perception.geometry import one_sided_share
 
@@ -354,3 +403,5 @@ def test_one_sided_share_counts_the_points_off_t1_on_their_side():
     # off T1 with a surface on the ray: 5 points; 3 in front by > 3 m, 1 behind, 1 near
     assert one_sided_share(dist, ahead, fit_m=1.0, off_m=3.0) == pytest.approx(3 / 5)
     assert one_sided_share(dist[:2], ahead[:2], fit_m=1.0, off_m=3.0) == 0.0
+    # of the points clearly off T1 only: 3 of 4 (the one 1.5 m off does not count)
+    assert one_sided_share(dist, ahead, fit_m=1.0, off_m=3.0, near_counts=False) == pytest.approx(3 / 4)
