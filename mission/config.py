@@ -92,7 +92,7 @@ class PerceptionConfig(StrictModel):
                                   "pair's points that must fit T1")
     change_one_sided: float = Field(0.8, gt=0.5, le=1, description="with align_on_unchanged: the least share of "
                                     "the points off T1 that lie more than 3 m on one side of it")
-    change_fallback: float | None = Field(0.9, gt=0.5, le=1, description="with align_on_unchanged: a pair that "
+    change_fallback: float | None = Field(0.95, gt=0.5, le=1, description="with align_on_unchanged: a pair that "
                                           "fails change_one_sided is aligned as a fallback when this share of its "
                                           "points more than 3 m off T1 lies on one side of it; used only by a "
                                           "capture none of whose pairs aligned otherwise (null: off)")

@@ -62,7 +62,7 @@ class DetectionParams:
     """with ``align_on_unchanged``: the least fraction of a pair's points that must fit T1"""
     change_one_sided: float = 0.8
     """with ``align_on_unchanged``: the least share of the points off T1 on one side of it"""
-    change_fallback: float | None = 0.9
+    change_fallback: float | None = 0.95
     """with ``align_on_unchanged``: a pair that fails ``change_one_sided`` is aligned as a
     fallback when this share of its points more than 3 m off T1 lies on one side of it; a
     capture uses such a pair only when none of its pairs aligned otherwise (None: off)"""

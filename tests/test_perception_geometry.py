@@ -358,12 +358,12 @@ def test_a_tower_pair_over_noisy_ground_is_aligned_as_a_fallback():
     noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))  # 0.7-1.6 m of depth
     strict = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15)
     assert not strict.aligned and 0.6 < strict.stats["one_sided"] < 0.8
-    tv = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.9)
+    tv = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.95)
     assert tv.aligned and tv.stats["aligned_on"] == "fallback" and tv.stats["one_sided_clear"] > 0.99
     assert np.linalg.norm(tv.poses[1].position - b.position) < 0.5 < np.linalg.norm(rb.position - b.position)
     # a building gone where another stands new: clearly off on both sides, no fallback either
     mx1, mx2, _, _, _, _, mscene = _tower_pair([(-25, -15, 40, 30, 35)])
-    mixed = two_view(mx1, mx2, K, ra, rb, mscene, change_min_fit=0.15, change_fallback=0.9)
+    mixed = two_view(mx1, mx2, K, ra, rb, mscene, change_min_fit=0.15, change_fallback=0.95)
     assert not mixed.aligned and mixed.stats["one_sided_clear"] < 0.85
 
 
@@ -378,7 +378,7 @@ def test_a_fallback_pair_serves_only_a_capture_with_no_other_aligned_pair():
     noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))
 
     def fallback():
-        return two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.9)
+        return two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.95)
 
     # alone, the fallback is the capture's best pair
     fb = fallback()
