@@ -266,7 +266,7 @@ def two_view(x1: np.ndarray, x2: np.ndarray, K: np.ndarray, pose1: Pose, pose2: 
     but has at least ``change_fallback`` of its points *clearly* off T1 on one side
     (``one_sided_share(near_counts=False)``) is aligned as a fallback (``aligned_on``
     ``'fallback'``): the capture uses it only where none of its pairs aligned otherwise
-    (``pipeline.ChangePerception.process``). Measured over a 400 m flight's 799 pairs against the true
+    (``pipeline.settle_pairs``). Measured over a 400 m flight's 799 pairs against the true
     poses (docs/perception.md, "Views dominated by a change"): a new 79 m tower filled the
     views over it, and their pairs fit T1 at 0.2-0.5; the 11 such pairs placed the partner
     1.05 m (median) and 0.62 deg off the truth, against 1.04 m and 0.54 deg for the 594
