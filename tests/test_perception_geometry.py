@@ -346,16 +346,23 @@ def test_a_view_a_new_tower_dominates_is_aligned_on_its_unchanged_part():
     assert not mixed.aligned and mixed.stats["one_sided"] < 0.8
 
 
-def test_a_tower_pair_over_noisy_ground_is_aligned_as_a_fallback():
-    """Synth 71's 63 m tower: the ground triangulated at twice the roof's range stands 1-3 m
-    off T1 on both sides, and the pair fails the one-sided share (0.73-0.79 there); of the
-    points clearly off T1 all are on the tower's side, so the fallback aligns it."""
+def _noisy_tower_pair():
+    """``_tower_pair`` with 40 % of its ground matches shifted 1.5-3.5 px in the second
+    capture (0.7-1.6 m of depth): ``(x1, x2, noisy x2, b, ra, rb, scene)``."""
     x1, x2, a, b, ra, rb, scene = _tower_pair([])
     ground = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15).points[:, 2] < 2.0
     rng = np.random.default_rng(0)
     sel = rng.choice(np.flatnonzero(ground), int(0.4 * ground.sum()), replace=False)
     noisy = x2.copy()
-    noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))  # 0.7-1.6 m of depth
+    noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))
+    return x1, x2, noisy, b, ra, rb, scene
+
+
+def test_a_tower_pair_over_noisy_ground_is_aligned_as_a_fallback():
+    """Synth 71's 63 m tower: the ground triangulated at twice the roof's range stands 1-3 m
+    off T1 on both sides, and the pair fails the one-sided share (0.73-0.79 there); of the
+    points clearly off T1 all are on the tower's side, so the fallback aligns it."""
+    x1, x2, noisy, b, ra, rb, scene = _noisy_tower_pair()
     strict = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15)
     assert not strict.aligned and 0.6 < strict.stats["one_sided"] < 0.8
     tv = two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.95)
@@ -370,12 +377,7 @@ def test_a_tower_pair_over_noisy_ground_is_aligned_as_a_fallback():
 def test_a_fallback_pair_serves_only_a_capture_with_no_other_aligned_pair():
     from perception.pipeline import settle_pairs
 
-    x1, x2, a, b, ra, rb, scene = _tower_pair([])
-    ground = two_view(x1, x2, K, ra, rb, scene, change_min_fit=0.15).points[:, 2] < 2.0
-    rng = np.random.default_rng(0)
-    sel = rng.choice(np.flatnonzero(ground), int(0.4 * ground.sum()), replace=False)
-    noisy = x2.copy()
-    noisy[sel, 0] += rng.choice([-1, 1], len(sel)) * rng.uniform(1.5, 3.5, len(sel))
+    x1, x2, noisy, b, ra, rb, scene = _noisy_tower_pair()
 
     def fallback():
         return two_view(x1, noisy, K, ra, rb, scene, change_min_fit=0.15, change_fallback=0.95)
