@@ -23,14 +23,18 @@ same input), and this test gave both runs a deterministic solver. Since 2026-12-
 product's default search (``planning.tsp_search: descent``) is that solver: greedy descent to
 a local optimum, the same tour under any load, so both runs use the product's own tours.
 
-A reduced camera (320 x 240, same five-camera rig, full-scale feature detection) keeps
-the pair at ~5 minutes on 2 loaded cores (flight 174 s, rehearsal 133 s, load ~4.5); the
-800 x 600 ``make demo`` rehearsal alone takes ~7.
+A reduced camera (320 x 240, same five-camera rig, full-scale feature detection), a
+prior path of ``min_observers`` 10 and the rehearsal run beside the flight in its own
+process keep the test at ~3 minutes on 2 cores (2026-12-24: 298 views, 3 changes, both done
+in 176 s; flown one after the other with ``min_observers`` 5, as before: 468 views, 393 s).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -43,7 +47,7 @@ from test_fly_e2e_support import check_result_folder, harness, records
 ROOT = Path(__file__).resolve().parent.parent
 WIDTH = 320
 
-# ~5 min on 2 loaded cores; the suite's 600 s per test leaves too little margin
+# ~3 min on 2 cores, more on a loaded machine; the suite's 600 s per test leaves too little margin
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 
@@ -59,10 +63,11 @@ def demo(tmp_path_factory):
     c = yaml.safe_load((ROOT / "field_configs" / "demo.yaml").read_text())
     c["camera"].update(width=WIDTH, height=WIDTH * 3 // 4)
     c["perception"]["detect_scale"] = 1.0
-    # at 320 px (~0.5 m per pixel) the default prior path (min_observers 20: 35 stops) gives
-    # perception one change on this scene; the denser path of min_observers 5 gives it more, so
-    # the comparison below has several changes to compare (it tests fly = rehearse, not recall)
-    c["planning"]["min_observers"] = 5
+    # the comparison below needs several changes to compare (it tests fly = rehearse, not
+    # recall). Measured 2026-12-24 at 320 px, rehearsal alone: min_observers 5 (the old
+    # setting) 468 views, 6 changes; 20 (the default) 437 views, 6 changes; 10: 298 views,
+    # 3 changes, the shortest flight that still gives several
+    c["planning"]["min_observers"] = 10
     # the rehearsal's take-off point, so both start from the same home (sitl-lite puts its
     # home there too: mission.sitl.emulator._home_from)
     c["vehicle"]["home_enu"] = [float(v) for v in default_home(load_bundle(scene, with_t2=False).t1)]
@@ -88,32 +93,45 @@ def _hulls(out: Path) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 async def test_fly_the_demo_scene_finds_what_the_rehearsal_finds(demo, tmp_path):
-    import mission.rehearsal as rehearsal
     from mission.controller import fly_async
     from mission.evaluate import evaluate_result, iou_matrix, match_changes
     from mission.journal import validate_summary
 
     scene, cfg_path = demo
     out, out_r = tmp_path / "flight", tmp_path / "rehearsal"
+    # the rehearsal needs nothing from the flight (its vehicle holds where sitl-lite's pose
+    # chain puts each stop, computed from the plan), so it runs beside it in its own process:
+    # the flight waits on the vehicle and the camera for part of its wall time
+    code = ("import sys, mission.rehearsal as r; "
+            "r.run_rehearsal(sys.argv[1], sys.argv[2], sys.argv[3], quiet=True, report=False)")
+    err_log = tmp_path / "rehearsal.stderr"
     t0 = time.monotonic()
-    async with harness(scene, cfg_path, speedup=30.0, camera_mavlink=True) as h:
-        s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
-        check_result_folder(out, h.sim)
-        sources = dict(h.node.pose_sources)
-    t_fly = time.monotonic() - t0
-    assert s["end_reason"] == "complete" and s["views_skipped"] == 0
-    # the camera node took every pose from MAVLink, and the frames say so
-    assert sources == {"mavlink": s["views_flown"]}
-    assert {json.loads((out / r["meta"]).read_text())["pose_source"] for r in records(out, "frame")} == {"mavlink"}
-    # waypoints replaced mid-flight: the held segment swapped while airborne, flying or holding
-    assert s["uploads"]["in_flight"] >= 1 and s["uploads"]["failed_attempts"] == 0
-    replaced = [d for d in records(out, "decision") if d["upload"]]
-    assert replaced and any(d["moving"] for d in replaced)
-
-    t1 = time.monotonic()
-    r = rehearsal.run_rehearsal(scene, cfg_path, out_r, quiet=True, report=False)
-    t_reh = time.monotonic() - t1
-    print(f"\ndemo at {WIDTH} px: flight {t_fly:.0f} s, rehearsal {t_reh:.0f} s wall; "
+    with err_log.open("wb") as err:
+        rehearse = subprocess.Popen([sys.executable, "-c", code, str(scene), str(cfg_path), str(out_r)],
+                                    stdout=subprocess.DEVNULL, stderr=err)
+    try:
+        async with harness(scene, cfg_path, speedup=30.0, camera_mavlink=True) as h:
+            s = await fly_async(scene, h.cfg, out, yes=True, quiet=True)
+            check_result_folder(out, h.sim)
+            sources = dict(h.node.pose_sources)
+        t_fly = time.monotonic() - t0
+        assert s["end_reason"] == "complete" and s["views_skipped"] == 0
+        # the camera node took every pose from MAVLink, and the frames say so
+        assert sources == {"mavlink": s["views_flown"]}
+        assert {json.loads((out / r["meta"]).read_text())["pose_source"] for r in records(out, "frame")} == {"mavlink"}
+        # waypoints replaced mid-flight: the held segment swapped while airborne, flying or holding
+        assert s["uploads"]["in_flight"] >= 1 and s["uploads"]["failed_attempts"] == 0
+        replaced = [d for d in records(out, "decision") if d["upload"]]
+        assert replaced and any(d["moving"] for d in replaced)
+        await asyncio.to_thread(rehearse.wait, timeout=900)
+    finally:
+        if rehearse.poll() is None:
+            rehearse.kill()
+            rehearse.wait()
+    assert rehearse.returncode == 0, err_log.read_text(errors="replace")[-3000:]
+    t_reh = time.monotonic() - t0
+    r = json.loads((out_r / "summary.json").read_text())
+    print(f"\ndemo at {WIDTH} px: flight {t_fly:.0f} s, rehearsal beside it {t_reh:.0f} s wall; "
           f"{s['views_flown']} views, {len(s['changes'])} changes, {s['uploads']}")
     validate_summary(r)
     for name in ("log.jsonl", "path.geojson", "changes.geojson", "config.resolved.yaml", "planner_state.json"):
