@@ -703,8 +703,9 @@ class MissionController:
         return pv
 
     def _target_done(self, ev) -> None:
+        cur = self.tracker.current
         self.record("target_done", target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4),
-                            reason=ev.reason)
+                    reason=ev.reason, centroid_enu=None if cur is None else [round(float(v), 2) for v in cur.centroid])
         self.tracker.finish_current()
         self.planner.set_target(target_arrays(self.tracker.current))
 

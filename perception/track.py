@@ -681,3 +681,27 @@ class TargetTracker:
             self._done.append(self._current)
         self._current = None
         self._pop_nearest()
+
+    def finish_nearest(self, centroid: np.ndarray, within_m: float = 25.0) -> Target | None:
+        """Close the area a flight's log closed (``revisit replay``): of the current and the
+        confirmed queued areas, the one whose points come nearest ``centroid (3,)`` (the
+        closed area's centroid, as the flight recorded it), if they come within ``within_m``;
+        returns it, or None (nothing closed: the replay found no such area). A replay whose
+        perception tracks other areas than the flight did would otherwise close whatever it
+        has current, and explore the flight's area as if it were another."""
+        c = np.asarray(centroid, float).reshape(3)
+        ready = ([self._current] if self._current is not None else []) + self.queue
+        if not ready:
+            return None
+        d = [min(float(np.linalg.norm(t.centroid - c)), float(np.min(np.linalg.norm(t.points - c, axis=1))))
+             if len(t.points) else np.inf for t in ready]
+        k = int(np.argmin(d))
+        if d[k] > within_m:
+            return None
+        t = ready[k]
+        if t is self._current:
+            self.finish_current()
+        else:
+            self._queue.remove(t)
+            self._done.append(t)
+        return t

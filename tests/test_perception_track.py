@@ -72,6 +72,29 @@ def test_disjoint_far_cluster_is_queued_not_merged():
     assert tr.current is None and len(tr.done) == 2
 
 
+def test_a_replay_closes_the_area_the_flight_closed_not_whatever_it_has_current():
+    """``finish_nearest`` (``revisit replay``): the flight's log says which area it closed by
+    its centroid; the replay closes its own area there, current or queued, and nothing when
+    it tracks no area near it."""
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    near = ChangeCluster(box_points([0, 0, 0], [10, 10, 10]), "added")
+    far = ChangeCluster(box_points([100, 0, 0], [110, 10, 10], seed=1), "removed")
+    mid = ChangeCluster(box_points([200, 0, 0], [210, 10, 10], seed=2), "added")
+    tr.update([far, near, mid], np.array([0.0, 0.0, 100.0]))
+    cur = tr.current
+    assert cur.kind == "added" and cur.centroid[0] < 11 and len(tr.queue) == 2
+    # the flight closed the area at x ~ 105: the replay's queued one, its current stays
+    t = tr.finish_nearest([104.0, 6.0, 4.0])
+    assert t is not None and t.kind == "removed" and tr.done == [t]
+    assert tr.current is cur and [q.centroid[0] > 199 for q in tr.queue] == [True]
+    # nothing the replay tracks lies near: nothing is closed
+    assert tr.finish_nearest([400.0, 0.0, 0.0]) is None
+    assert tr.current is cur and len(tr.done) == 1 and len(tr.queue) == 1
+    # the current one: closed, and the nearest queued area becomes current
+    assert tr.finish_nearest(cur.centroid) is cur
+    assert tr.done[-1] is cur and tr.current.centroid[0] > 199 and not tr.queue
+
+
 def test_new_area_is_confirmed_by_a_second_frame_and_one_offs_are_forgotten():
     tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2)
     real = lambda seed: ChangeCluster(box_points([0, 0, 0], [10, 10, 10], seed=seed), "added")

@@ -165,6 +165,12 @@ def test_replay_reproduces_the_flight_and_applies_a_new_config(scene_and_config,
     kinds = [json.loads(line)["kind"] for line in (out / "log.jsonl").read_text().splitlines()]
     src_kinds = [json.loads(line)["kind"] for line in (src / "log.jsonl").read_text().splitlines()]
     assert kinds[0] == "replay_start" and kinds.count("target_done") == src_kinds.count("target_done") >= 1
+    # the flight's log says where each closed area lay; the replay closed its own area there,
+    # the same one (same id) with the same code and configuration
+    done_src = [json.loads(line) for line in (src / "log.jsonl").read_text().splitlines() if '"target_done"' in line]
+    done_rep = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if '"target_done"' in line]
+    assert all(len(r["centroid_enu"]) == 3 for r in done_src)
+    assert [r["closed"] for r in done_rep] == [r["target_id"] for r in done_src]
 
     strict = yaml.safe_load(cfg.read_text())
     strict["perception"]["min_change_volume_m3"] = 1.0e6
