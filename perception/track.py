@@ -702,6 +702,6 @@ class TargetTracker:
         if t is self._current:
             self.finish_current()
         else:
-            self._queue.remove(t)
+            self._queue = [q for q in self._queue if q is not t]  # by identity: == compares arrays
             self._done.append(t)
         return t

@@ -83,16 +83,16 @@ def test_a_replay_closes_the_area_the_flight_closed_not_whatever_it_has_current(
     tr.update([far, near, mid], np.array([0.0, 0.0, 100.0]))
     cur = tr.current
     assert cur.kind == "added" and cur.centroid[0] < 11 and len(tr.queue) == 2
-    # the flight closed the area at x ~ 105: the replay's queued one, its current stays
-    t = tr.finish_nearest([104.0, 6.0, 4.0])
-    assert t is not None and t.kind == "removed" and tr.done == [t]
-    assert tr.current is cur and [q.centroid[0] > 199 for q in tr.queue] == [True]
+    # the flight closed the area at x ~ 205: the replay's second queued one; its current stays
+    t = tr.finish_nearest([204.0, 6.0, 4.0])
+    assert t is not None and t.centroid[0] > 199 and len(tr.done) == 1 and tr.done[0] is t
+    assert tr.current is cur and [q.kind for q in tr.queue] == ["removed"]
     # nothing the replay tracks lies near: nothing is closed
     assert tr.finish_nearest([400.0, 0.0, 0.0]) is None
     assert tr.current is cur and len(tr.done) == 1 and len(tr.queue) == 1
     # the current one: closed, and the nearest queued area becomes current
     assert tr.finish_nearest(cur.centroid) is cur
-    assert tr.done[-1] is cur and tr.current.centroid[0] > 199 and not tr.queue
+    assert tr.done[-1] is cur and tr.current.kind == "removed" and not tr.queue
 
 
 def test_new_area_is_confirmed_by_a_second_frame_and_one_offs_are_forgotten():
