@@ -684,8 +684,9 @@ class TargetTracker:
 
     def finish_nearest(self, centroid: np.ndarray, within_m: float = 25.0) -> Target | None:
         """Close the area a flight's log closed (``revisit replay``): of the current and the
-        confirmed queued areas, the one whose points come nearest ``centroid (3,)`` (the
-        closed area's centroid, as the flight recorded it), if they come within ``within_m``;
+        confirmed queued areas, the one nearest ``centroid (3,)`` (the closed area's centroid,
+        as the flight recorded it; by its own centroid or its nearest point, whichever is
+        nearer), if that is within ``within_m``;
         returns it, or None (nothing closed: the replay found no such area). A replay whose
         perception tracks other areas than the flight did would otherwise close whatever it
         has current, and explore the flight's area as if it were another."""
