@@ -46,8 +46,8 @@ from typing import Any
 import numpy as np
 
 from mission.errors import RevisitError
-from mission.flight_state import (journal_columns, journal_targets, planner_states, target_arrays, tracker_from_dict,
-                                  tracker_to_dict)
+from mission.flight_state import (journal_columns, journal_targets, planner_states, target_arrays, target_done_fields,
+                                  tracker_from_dict, tracker_to_dict)
 from mission.refutation import refute_step
 from mission.upload import SegmentStop, SegmentUploader, build_segment, gimbal_pitch, yaw_error
 
@@ -703,9 +703,7 @@ class MissionController:
         return pv
 
     def _target_done(self, ev) -> None:
-        cur = self.tracker.current
-        self.record("target_done", target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4),
-                    reason=ev.reason, centroid_enu=None if cur is None else [round(float(v), 2) for v in cur.centroid])
+        self.record("target_done", **target_done_fields(ev, self.tracker.current))
         self.tracker.finish_current()
         self.planner.set_target(target_arrays(self.tracker.current))
 

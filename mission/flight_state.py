@@ -215,3 +215,11 @@ def target_arrays(t):
     if t is None:
         return None
     return TargetArrays(points=t.points, hull_vertices=t.hull_vertices, id=int(t.id), hull_faces=t.hull_faces)
+
+
+def target_done_fields(ev, current) -> dict:
+    """The ``target_done`` record of the planner's ``TargetDone`` ``ev`` for the tracker's
+    ``current`` area (the one it closes): also its ``centroid_enu``, by which ``revisit
+    replay`` closes the same area (``TargetTracker.finish_nearest``)."""
+    return dict(target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4), reason=ev.reason,
+                centroid_enu=None if current is None else [round(float(v), 2) for v in current.centroid])

@@ -25,7 +25,7 @@ import numpy as np
 
 from mission.config import RevisitConfig, dump_config, load_config
 from mission.errors import RevisitError
-from mission.flight_state import target_arrays
+from mission.flight_state import target_arrays, target_done_fields
 from mission.kinematics import KinematicVehicle
 
 METHODS = ("revisit", "rd2", "rd3", "full")
@@ -243,9 +243,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         return StopPlan(i, pv.position, pv.rotations, pv.mode, pv)
 
     def _target_done(ev) -> None:
-        cur = tracker.current
-        journal.record("target_done", target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4),
-                       reason=ev.reason, centroid_enu=None if cur is None else [round(float(v), 2) for v in cur.centroid])
+        journal.record("target_done", **target_done_fields(ev, tracker.current))
         tracker.finish_current()
         if feed is not None:
             feed.event(f"target {ev.target_id} explored ({ev.reason})", kind="decision")
