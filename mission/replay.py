@@ -173,13 +173,12 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
             task = progress.add_task("replay", total=total, info="")
             for kind, ev in events:
                 if kind == "target_done":
-                    if ev.get("centroid_enu") is not None:  # the flight's area, wherever the replay tracks it
-                        t = tracker.finish_nearest(ev["centroid_enu"])
-                        closed = None if t is None else t.id
-                    else:  # a log from before 2026-12-24: the replay's current area
-                        closed = None if tracker.current is None else tracker.current.id
-                        tracker.finish_current()
-                    journal.record("target_done", target_id=ev.get("target_id"), replayed=True, closed=closed)
+                    # the flight's area, wherever the replay tracks it; a log from before
+                    # 2026-12-24 has no centroid: the replay's current area
+                    c = ev.get("centroid_enu")
+                    t = tracker.finish_nearest(c) if c is not None else tracker.finish_current()
+                    journal.record("target_done", target_id=ev.get("target_id"), replayed=True,
+                                   closed=None if t is None else t.id)
                     continue
                 if done >= total:
                     break

@@ -675,19 +675,22 @@ class TargetTracker:
         d = [float(np.min(np.linalg.norm(self._queue[k].points - self._last_position, axis=1))) for k in ready]
         self._current = self._queue.pop(ready[int(np.argmin(d))])
 
-    def finish_current(self) -> None:
-        """The planner found T^t explored: push it to ``done``, pop the nearest queued area."""
-        if self._current is not None:
-            self._done.append(self._current)
+    def finish_current(self) -> Target | None:
+        """The planner found T^t explored: push it to ``done``, pop the nearest queued area;
+        returns the closed area (None: there was none)."""
+        t = self._current
+        if t is not None:
+            self._done.append(t)
         self._current = None
         self._pop_nearest()
+        return t
 
     def finish_nearest(self, centroid: np.ndarray, within_m: float = 25.0) -> Target | None:
         """Close the area a flight's log closed (``revisit replay``): of the current and the
         confirmed queued areas, the one nearest ``centroid (3,)`` (the closed area's centroid,
         as the flight recorded it; by its own centroid or its nearest point, whichever is
-        nearer), if that is within ``within_m``;
-        returns it, or None (nothing closed: the replay found no such area). A replay whose
+        nearer), if that is within ``within_m``; returns it, or None (nothing closed: the
+        replay found no such area). A replay whose
         perception tracks other areas than the flight did would otherwise close whatever it
         has current, and explore the flight's area as if it were another."""
         c = np.asarray(centroid, float).reshape(3)
@@ -701,8 +704,7 @@ class TargetTracker:
             return None
         t = ready[k]
         if t is self._current:
-            self.finish_current()
-        else:
-            self._queue = [q for q in self._queue if q is not t]  # by identity: == compares arrays
-            self._done.append(t)
+            return self.finish_current()
+        self._queue = [q for q in self._queue if q is not t]  # by identity: == compares arrays
+        self._done.append(t)
         return t

@@ -162,13 +162,14 @@ def test_replay_reproduces_the_flight_and_applies_a_new_config(scene_and_config,
     out = tmp_path / "same"
     assert len(list((out / "frames").glob("*_mask.png"))) == summary["views_flown"]
     assert (out / "report" / "top_down.png").is_file() and (out / "path.geojson").read_bytes() == (src / "path.geojson").read_bytes()
-    kinds = [json.loads(line)["kind"] for line in (out / "log.jsonl").read_text().splitlines()]
-    src_kinds = [json.loads(line)["kind"] for line in (src / "log.jsonl").read_text().splitlines()]
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    src_log = [json.loads(line) for line in (src / "log.jsonl").read_text().splitlines()]
+    kinds, src_kinds = [r["kind"] for r in log], [r["kind"] for r in src_log]
     assert kinds[0] == "replay_start" and kinds.count("target_done") == src_kinds.count("target_done") >= 1
     # the flight's log says where each closed area lay; the replay closed its own area there,
     # the same one (same id) with the same code and configuration
-    done_src = [json.loads(line) for line in (src / "log.jsonl").read_text().splitlines() if '"target_done"' in line]
-    done_rep = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if '"target_done"' in line]
+    done_src = [r for r in src_log if r["kind"] == "target_done"]
+    done_rep = [r for r in log if r["kind"] == "target_done"]
     assert all(len(r["centroid_enu"]) == 3 for r in done_src)
     assert [r["closed"] for r in done_rep] == [r["target_id"] for r in done_src]
 
