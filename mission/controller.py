@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from mission.errors import RevisitError
-from mission.flight_state import (journal_columns, journal_targets, planner_states, target_arrays, target_done_fields,
+from mission.flight_state import (finish_target, journal_columns, journal_targets, planner_states, target_arrays,
                                   tracker_from_dict, tracker_to_dict)
 from mission.refutation import refute_step
 from mission.upload import SegmentStop, SegmentUploader, build_segment, gimbal_pitch, yaw_error
@@ -703,9 +703,7 @@ class MissionController:
         return pv
 
     def _target_done(self, ev) -> None:
-        self.record("target_done", **target_done_fields(ev, self.tracker.current))
-        self.tracker.finish_current()
-        self.planner.set_target(target_arrays(self.tracker.current))
+        finish_target(ev, self.tracker, self.planner, self.record)
 
     # ------------------------------------------------------------------ the loop
     async def _loop(self) -> None:

@@ -223,3 +223,13 @@ def target_done_fields(ev, current) -> dict:
     replay`` closes the same area (``TargetTracker.finish_nearest``)."""
     return dict(target_id=ev.target_id, views=ev.views, seen_fraction=round(ev.seen_fraction, 4), reason=ev.reason,
                 centroid_enu=None if current is None else [round(float(v), 2) for v in current.centroid])
+
+
+def finish_target(ev, tracker, planner, record) -> None:
+    """Algorithm 1's 'target done' (line 'the target is fully explored'), one way for the
+    controller and the rehearsal: ``record`` the ``target_done`` record, close the
+    tracker's current area, and give the planner the area that follows (or none)."""
+    record("target_done", **target_done_fields(ev, tracker.current))
+    tracker.finish_current()
+    if planner is not None:
+        planner.set_target(target_arrays(tracker.current))

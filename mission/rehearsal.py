@@ -25,7 +25,7 @@ import numpy as np
 
 from mission.config import RevisitConfig, dump_config, load_config
 from mission.errors import RevisitError
-from mission.flight_state import target_arrays, target_done_fields
+from mission.flight_state import finish_target, target_arrays
 from mission.kinematics import KinematicVehicle
 
 METHODS = ("revisit", "rd2", "rd3", "full")
@@ -243,12 +243,9 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         return StopPlan(i, pv.position, pv.rotations, pv.mode, pv)
 
     def _target_done(ev) -> None:
-        journal.record("target_done", **target_done_fields(ev, tracker.current))
-        tracker.finish_current()
+        finish_target(ev, tracker, planner, journal.record)
         if feed is not None:
             feed.event(f"target {ev.target_id} explored ({ev.reason})", kind="decision")
-        if planner is not None:
-            planner.set_target(target_arrays(tracker.current))
 
     progress = Progress(TextColumn("[bold blue]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stops"),
                         TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, transient=False)
