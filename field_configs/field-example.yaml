@@ -18,6 +18,8 @@ planning:
   safe_height_m: 120.0  # check local regulation (EU open category: 120 m AGL)
   sample_spacing_m: 3.0
   removal_spacing_m: null  # e.g. 6: the removal on samples 6 m apart, checked on all (1.7-2.8x faster at 0.8 km², planning.coverage)
+perception:
+  texture_budget_mb: 2048   # T1 textures kept in memory (MB); a bigger T1 loses its finest texels first
 vehicle:
   connection_url: serial:///dev/ttyUSB0:57600
   cruise_speed_m_s: 8.0

@@ -84,7 +84,7 @@ class SimBackend:
     def __init__(self, scene: Path, cfg) -> None:
         from planning.scene import load_bundle
 
-        bundle = load_bundle(scene, with_changes=False)
+        bundle = load_bundle(scene, with_changes=False, texture_budget_mb=cfg.perception.texture_budget_mb)
         if bundle.t2 is None:
             raise RevisitError(f"{scene}: the sim camera needs the T2 world (t2 in scene.yaml)")
         self.geo = bundle.geo

@@ -76,6 +76,9 @@ class PerceptionConfig(StrictModel):
     matcher: Literal["sift", "orb", "loftr", "disk_lightglue"] = Field("sift", description="local feature back end")
     weights_path: str | None = Field(None, description="local weights of a learned matcher: a file (or, for disk_lightglue, a directory holding the official files)")
     device: Literal["cpu", "cuda"] = Field("cpu", description="torch device of a learned matcher")
+    texture_budget_mb: float | None = Field(2048.0, gt=0, description="decoded texture memory the scene loader keeps per "
+                                            "mesh (T1, and the rehearsal's T2), in MB; over it the finest texels halve "
+                                            "first (planning.texture_budget); null keeps every texel")
     recent_views: int = Field(8, ge=2, description="Sec. 5: views used for 3D change extraction")
     detect_scale: float = Field(0.5, gt=0.05, le=1.0, description="image scale for feature detection")
     range_threshold_m: float = Field(2.5, gt=0, description="geometric cue: T1 vs T2 range difference threshold")

@@ -490,6 +490,8 @@ class MissionController:
             dump_config(self.cfg, out / "config.resolved.yaml")
         self.record("start" if not self.resume else "resume_start", scene=self.bundle.name, scene_dir=str(self.scene_dir),
                     url=self.cfg.vehicle.connection_url, rig=self.cfg.rig.kind, publish=False)
+        for note in self.bundle.texture_notes:  # planning.texture_budget: T1's textures did not fit
+            self.record("textures_reduced", note=note, publish=False)
         try:
             self.bus = Bus(self.cfg.bus)
         except Exception as exc:
@@ -1147,7 +1149,7 @@ async def fly_async(scene_dir: Path | None, cfg, out: Path, *, resume: bool = Fa
         from mission.world.synth import demo_bundle
 
         scene_dir = Path(demo_bundle())
-    bundle = load_bundle(scene_dir, with_t2=False, with_changes=False)
+    bundle = load_bundle(scene_dir, with_t2=False, with_changes=False, texture_budget_mb=cfg.perception.texture_budget_mb)
     ctl = MissionController(cfg, bundle, Path(scene_dir), Path(out), resume=resume, yes=yes, options=options, quiet=quiet)
     return await ctl.run()
 

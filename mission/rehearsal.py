@@ -158,7 +158,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     console = Console(stderr=True, quiet=quiet)
     cfg = load_config(config)
     scene_dir = Path(scene_dir) if scene_dir is not None else _demo_bundle()
-    bundle = load_bundle(scene_dir)
+    bundle = load_bundle(scene_dir, texture_budget_mb=cfg.perception.texture_budget_mb)
     if bundle.t2 is None:
         raise RevisitError(f"{scene_dir}: a rehearsal needs the T2 world (t2 in scene.yaml)")
     out = Path(out)
@@ -169,6 +169,9 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     dump_config(cfg, out / "config.resolved.yaml")
     journal = Journal(out)
     journal.record("start", scene=bundle.name, method=method, scene_dir=str(scene_dir))
+    for note in bundle.texture_notes:  # planning.texture_budget: the scene's textures did not fit
+        console.print(f"[yellow]textures {note}[/yellow]")
+        journal.record("textures_reduced", note=note)
     if plane["raised"]:
         console.print(f"[yellow]planning.safe_height_m {plane['configured_m']:g} m clears the scene's highest point "
                       f"({plane['scene_top_m']:.1f} m) by less than vehicle.min_clearance_m: this rehearsal flies "

@@ -151,7 +151,7 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
     scene_dir = Path(scene_dir) if scene_dir is not None else _source_scene(src)
     if scene_dir is None:
         raise RevisitError(f"{src}: the log names no scene; give the T1 bundle with --scene")
-    bundle = load_bundle(scene_dir, with_t2=False)
+    bundle = load_bundle(scene_dir, with_t2=False, texture_budget_mb=cfg.perception.texture_budget_mb)
     events = list(replay_events(src))
     n_frames = sum(1 for k, _ in events if k == "frame")
     if n_frames == 0:

@@ -10,6 +10,7 @@ boundary (pymap3d, WGS84 ellipsoid; altitudes are AMSL metres as in the manifest
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -18,6 +19,7 @@ import numpy as np
 import yaml
 
 from planning.config import LABEL_ID, LABELS
+from planning.texture_budget import DEFAULT_BUDGET_MB as DEFAULT_TEXTURE_BUDGET_MB
 
 
 class SceneError(ValueError):
@@ -84,6 +86,7 @@ class Mesh:
     materials: list[Material]
     face_object: np.ndarray
     object_names: list[str]
+    texture_notes: list[str] = field(default_factory=list)  #: what the loader reduced (``planning.texture_budget``)
 
     def __post_init__(self) -> None:
         v, f = self.vertices, self.faces
@@ -178,6 +181,11 @@ class SceneBundle:
         """``(2, 2)`` xy min/max of the T1 mesh."""
         return self.t1.bounds[:, :2]
 
+    @property
+    def texture_notes(self) -> list[str]:
+        """What the loader's texture budget reduced, per mesh ("t1: ...", "t2: ...")."""
+        return [f"{k}: {n}" for k, m in (("t1", self.t1), ("t2", self.t2)) if m is not None for n in m.texture_notes]
+
 
 def _read_manifest(root: Path) -> dict[str, Any]:
     path = root / "scene.yaml"
@@ -218,14 +226,51 @@ def _label_of_name(*names: str | None) -> int | None:
     return None
 
 
-def _image_to_array(img) -> np.ndarray | None:
-    if img is None:
-        return None
-    arr = np.asarray(img.convert("RGB"))
-    return np.ascontiguousarray(arr, dtype=np.uint8)
+def _decode_textures(mesh: "Mesh", pending: dict[int, Any], budget_mb: float | None) -> None:
+    """Decode the materials' ``pending`` textures into ``mesh.materials``, each image once
+    however many materials share it, reduced to fit ``budget_mb`` (None: no budget) by
+    ``planning.texture_budget``; what was reduced goes to ``mesh.texture_notes``."""
+    from planning import texture_budget as tb
+
+    if not pending:
+        return
+    images: list[Any] = []
+    slot: dict[int, int] = {}
+    image_of_material = np.full(len(mesh.materials), -1, np.int64)
+    for m, img in sorted(pending.items()):
+        if id(img) not in slot:
+            slot[id(img)] = len(images)
+            images.append(img)
+        image_of_material[m] = slot[id(img)]
+    sizes = [(int(img.size[0]), int(img.size[1])) for img in images]
+    texel = tb.texel_sizes(mesh.vertices, mesh.faces, mesh.uv, image_of_material[mesh.face_material], sizes)
+    budget = math.inf if budget_mb is None else float(budget_mb) * 1e6
+    plan = tb.plan_reductions(sizes, texel, budget)
+    arrays = []
+    for img, r in zip(images, plan):
+        try:
+            arrays.append(tb.decode_reduced(img, r.k))
+        except (OSError, ValueError, SyntaxError) as exc:  # PIL's errors on a corrupt image
+            w, h = sizes[len(arrays)]
+            name = getattr(img, "filename", "") or f"{w} x {h} px"
+            raise SceneError(f"a texture ({name}) cannot be decoded ({type(exc).__name__}: {exc})") from None
+    for m, i in enumerate(image_of_material):
+        if i >= 0:
+            mesh.materials[m].texture = arrays[i]
+    reduced = [(r, img) for r, img in zip(plan, images) if r.k > 1]
+    if reduced:
+        before = sum(3 * w * h for w, h in sizes) / 1e6
+        after = sum(a.nbytes for a in arrays) / 1e6
+        mesh.texture_notes.append(
+            f"{len(reduced)} of {len(images)} textures reduced to fit {budget_mb:g} MB "
+            f"({before:.0f} -> {after:.0f} MB decoded; factors {sorted({r.k for r, _ in reduced})}, "
+            f"finest texel kept {min(r.texel_m * r.k for r in plan):.3f} m)")
 
 
-def _material_of(visual, cache: dict[int, int], materials: list[Material]) -> tuple[int, str | None]:
+def _material_of(visual, cache: dict[int, int], materials: list[Material], pending: dict[int, Any]) -> tuple[int, str | None]:
+    """The index of ``visual``'s material in ``materials`` (added on first sight) and its
+    name; a base colour texture is left undecoded in ``pending`` (material index -> PIL
+    image) for ``_decode_textures``."""
     mat = getattr(visual, "material", None)
     if mat is None:
         key = -1
@@ -247,15 +292,19 @@ def _material_of(visual, cache: dict[int, int], materials: list[Material]) -> tu
         if factor.shape[0] == 3:
             factor = np.append(factor, 1.0)
         cache[key] = len(materials)
-        materials.append(Material(name, factor.astype(np.float32), _image_to_array(tex)))
+        materials.append(Material(name, factor.astype(np.float32), None))
+        if tex is not None:
+            pending[cache[key]] = tex
     return cache[key], getattr(mat, "name", None)
 
 
-def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path | None = None) -> Mesh:
+def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path | None = None,
+              texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB) -> Mesh:
     """Load a labelled mesh (GLB/glTF, OBJ+MTL, PLY) into a ``Mesh`` in ENU metres.
 
     ``labels_spec`` is the manifest's ``labels`` mapping (from: names | face_property |
-    points). Faces with no label are terrain.
+    points). Faces with no label are terrain. The decoded textures fit
+    ``texture_budget_mb`` (``planning.texture_budget``; None: kept whole).
     """
     import trimesh
 
@@ -273,6 +322,7 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
     verts, faces, labels, mats, uvs, cols, objs, names = [], [], [], [], [], [], [], []
     materials: list[Material] = []
     cache: dict[int, int] = {}
+    pending: dict[int, Any] = {}  # material index -> its undecoded texture
     offset = 0
     for node in loaded.graph.nodes_geometry:
         transform, geom_name = loaded.graph[node]
@@ -283,7 +333,7 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
         f = np.asarray(geom.faces, dtype=np.int64)
         nv, nf = len(v), len(f)
         visual = geom.visual
-        mat_index, mat_name = _material_of(visual, cache, materials)
+        mat_index, mat_name = _material_of(visual, cache, materials, pending)
         uv = getattr(visual, "uv", None)
         uv = np.full((nv, 2), np.nan, np.float32) if uv is None or len(uv) != nv else np.asarray(uv, np.float32)
         col = None
@@ -307,6 +357,7 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
                 # face colours: fold into per-vertex by unsharing is costly; keep a material tint
                 fc = np.asarray(visual.face_colors, np.float32) / 255.0
                 materials[mat_index] = Material(materials[mat_index].name, fc.mean(axis=0), None)
+                pending.pop(mat_index, None)
         label = None
         if source == "names":
             label = _label_of_name(str(node), str(geom_name), mat_name, geom.metadata.get("name"))
@@ -338,6 +389,10 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
     )
     if not np.isfinite(mesh.vertices).all():
         raise SceneError(f"{path}: the mesh has non-finite vertex coordinates")
+    try:
+        _decode_textures(mesh, pending, texture_budget_mb)
+    except SceneError as exc:
+        raise SceneError(f"{path}: {exc}") from None
     if source == "points":
         mesh.face_labels = _point_labels(mesh, labels_spec, root or path.parent)
     return mesh
@@ -425,8 +480,10 @@ def _point_labels(mesh: Mesh, labels_spec: dict[str, Any], root: Path) -> np.nda
     return out
 
 
-def load_bundle(root: str | Path, *, with_t2: bool = True, with_changes: bool = True) -> SceneBundle:
-    """Load a scene bundle folder exactly as ``shared/design/scene-bundle.md`` specifies."""
+def load_bundle(root: str | Path, *, with_t2: bool = True, with_changes: bool = True,
+                texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB) -> SceneBundle:
+    """Load a scene bundle folder exactly as ``shared/design/scene-bundle.md`` specifies;
+    each mesh's decoded textures fit ``texture_budget_mb`` (``planning.texture_budget``)."""
     root = Path(root)
     data = _read_manifest(root)
     labels_spec = data.get("labels") or {"from": "names"}
@@ -439,10 +496,10 @@ def load_bundle(root: str | Path, *, with_t2: bool = True, with_changes: bool = 
         raise SceneError(f"{root / 'scene.yaml'}: origin lat/lon/alt must be numbers") from None
     if not (-90 <= geo.lat <= 90 and -180 <= geo.lon <= 180):
         raise SceneError(f"{root / 'scene.yaml'}: origin lat/lon out of range: {geo}")
-    t1 = load_mesh(root / str(data["t1"]), labels_spec, root)
+    t1 = load_mesh(root / str(data["t1"]), labels_spec, root, texture_budget_mb)
     t2 = None
     if with_t2 and data.get("t2"):
-        t2 = load_mesh(root / str(data["t2"]), labels_spec, root)
+        t2 = load_mesh(root / str(data["t2"]), labels_spec, root, texture_budget_mb)
     changes: list[GroundTruthChange] = []
     if with_changes:
         for i, ch in enumerate(data.get("changes") or []):
