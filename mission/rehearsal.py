@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -252,78 +253,95 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
 
     progress = Progress(TextColumn("[bold blue]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} stops"),
                         TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, transient=False)
+    aborted: str | None = None  # why the flight ended early (the results are written all the same)
+    frame_faults = 0
     with progress:
         task = progress.add_task(f"{method} flight", total=est_total, info="")
         i = 0
-        while True:
-            if max_stops is not None and i >= max_stops:
-                journal.record("stop_limit", max_stops=max_stops)
-                break
-            sp = next_stop(i)
-            if sp is None:
-                break
-            rots = np.asarray(sp.rotations).reshape(-1, 3, 3)
-            vehicle.fly_to(sp.position, _heading_of(rots[0]))
-            clusters_all = []
-            for k, rot in enumerate(rots):
-                if k > 0 and rig.kind == "gimbal":
-                    vehicle.turn_to(_heading_of(rot))
-                if k == 0 or rig.kind == "gimbal":
-                    vehicle.capture()
-                cap = simcam.capture(held(sp.position), rot, vehicle.time_s)
-                rgb = _cap_field(cap, "rgb", "image")
-                jpeg = _cap_field(cap, "jpeg")
-                rpos = np.asarray(_cap_field(cap, "reported_position", "position"), dtype=np.float64)
-                rrot = np.asarray(_cap_field(cap, "reported_rotation", "rotation"), dtype=np.float64)
-                tf = time.perf_counter()
-                try:
-                    res = perception.process(FrameInput(view_id, rgb, rpos, rrot, vehicle.time_s))
-                except FrameError as exc:
-                    journal.record("frame_error", view_id=view_id, error=str(exc))
-                    res = None
-                frame_times.append(time.perf_counter() - tf)
-                meta = {"stop": sp.index, "mode": sp.mode, "reported_position": rpos, "reported_rotation": rrot,
-                        "true_position": sp.position, "true_rotation": rot, "flight_time_s": vehicle.time_s}
-                if res is not None:
-                    meta.update({"refined_position": res.refined_position, "refined_rotation": res.refined_rotation,
-                                 "stats": {k2: v for k2, v in res.stats.items() if isinstance(v, (int, float, str, bool))},
-                                 "timings": res.timings, "clusters": len(res.clusters)})
-                    clusters_all.extend(res.clusters)
-                journal.write_frame(view_id, views_flown, jpeg, meta, None if res is None else res.diff_mask)
+        try:
+            while True:
+                if max_stops is not None and i >= max_stops:
+                    journal.record("stop_limit", max_stops=max_stops)
+                    break
+                sp = next_stop(i)
+                if sp is None:
+                    break
+                rots = np.asarray(sp.rotations).reshape(-1, 3, 3)
+                vehicle.fly_to(sp.position, _heading_of(rots[0]))
+                clusters_all = []
+                for k, rot in enumerate(rots):
+                    if k > 0 and rig.kind == "gimbal":
+                        vehicle.turn_to(_heading_of(rot))
+                    if k == 0 or rig.kind == "gimbal":
+                        vehicle.capture()
+                    cap = simcam.capture(held(sp.position), rot, vehicle.time_s)
+                    rgb = _cap_field(cap, "rgb", "image")
+                    jpeg = _cap_field(cap, "jpeg")
+                    rpos = np.asarray(_cap_field(cap, "reported_position", "position"), dtype=np.float64)
+                    rrot = np.asarray(_cap_field(cap, "reported_rotation", "rotation"), dtype=np.float64)
+                    tf = time.perf_counter()
+                    try:
+                        res = perception.process(FrameInput(view_id, rgb, rpos, rrot, vehicle.time_s))
+                    except FrameError as exc:
+                        journal.record("frame_error", view_id=view_id, error=str(exc))
+                        res = None
+                    except Exception as exc:  # a fault on one frame must not end the flight
+                        frame_faults += 1
+                        journal.record("frame_error", view_id=view_id, error=repr(exc),
+                                       traceback=traceback.format_exc(limit=12))
+                        if frame_faults == 1:
+                            console.print(f"[yellow]perception failed on view {view_id} ({exc!r}); the flight goes on, "
+                                          f"every such frame is in log.jsonl (frame_error)[/yellow]")
+                        res = None
+                    frame_times.append(time.perf_counter() - tf)
+                    meta = {"stop": sp.index, "mode": sp.mode, "reported_position": rpos, "reported_rotation": rrot,
+                            "true_position": sp.position, "true_rotation": rot, "flight_time_s": vehicle.time_s}
+                    if res is not None:
+                        meta.update({"refined_position": res.refined_position, "refined_rotation": res.refined_rotation,
+                                     "stats": {k2: v for k2, v in res.stats.items() if isinstance(v, (int, float, str, bool))},
+                                     "timings": res.timings, "clusters": len(res.clusters)})
+                        clusters_all.extend(res.clusters)
+                    journal.write_frame(view_id, views_flown, jpeg, meta, None if res is None else res.diff_mask)
+                    if feed is not None:
+                        feed.frame(view_id, views_flown, jpeg, sp.position, rot, cam, None,
+                                   None if res is None else res.diff_mask, meta.get("stats", {}))
+                    tracker.update(res.clusters if res is not None else [], sp.position)
+                    view_id += 1
+                    views_flown += 1
+                stops_flown += 1
+                target = tracker.current
+                rec = {"stop": sp.index, "mode": sp.mode, "position_enu": [round(float(c), 2) for c in sp.position],
+                       "views": int(len(rots)), "clusters": len(clusters_all), "target": None if target is None else int(target.id),
+                       "queue": len(tracker.queue), "flight_time_s": round(vehicle.time_s, 2)}
+                if planner is not None:
+                    events = planner.observe(sp.planned, target_arrays(target))
+                    rec["nbv_ms"] = round(planner.step_times[-1] * 1000.0, 2)
+                    rec["planned"] = sp.planned.to_record()
+                    journal.record("view", **rec)
+                    for ev in events:
+                        _target_done(ev)
+                    for ev in refute_step(tracker, planner, perception, cfg.perception, journal.record):
+                        _target_done(ev)
+                else:
+                    journal.record("view", **rec)
+                flown_stops.append(rec)
                 if feed is not None:
-                    feed.frame(view_id, views_flown, jpeg, sp.position, rot, cam, None,
-                               None if res is None else res.diff_mask, meta.get("stats", {}))
-                tracker.update(res.clusters if res is not None else [], sp.position)
-                view_id += 1
-                views_flown += 1
-            stops_flown += 1
-            target = tracker.current
-            rec = {"stop": sp.index, "mode": sp.mode, "position_enu": [round(float(c), 2) for c in sp.position],
-                   "views": int(len(rots)), "clusters": len(clusters_all), "target": None if target is None else int(target.id),
-                   "queue": len(tracker.queue), "flight_time_s": round(vehicle.time_s, 2)}
-            if planner is not None:
-                events = planner.observe(sp.planned, target_arrays(target))
-                rec["nbv_ms"] = round(planner.step_times[-1] * 1000.0, 2)
-                rec["planned"] = sp.planned.to_record()
-                journal.record("view", **rec)
-                for ev in events:
-                    _target_done(ev)
-                for ev in refute_step(tracker, planner, perception, cfg.perception, journal.record):
-                    _target_done(ev)
-            else:
-                journal.record("view", **rec)
-            flown_stops.append(rec)
-            if feed is not None:
-                feed.stop(sp.position, _heading_of(rots[0]), i, progress.tasks[0].total)
-                if target is not None and (not feed.decisions or not feed.decisions[-1].startswith(f"stop {i}:")):
-                    feed.decisions.append(f"stop {i}: {sp.mode}, target {int(target.id)}")
-                feed.state([], target, tracker.done + tracker.queue,
-                           {"perception_frame": float(np.mean(frame_times)) if frame_times else 0.0,
-                            "nbv_step": float(rec.get("nbv_ms") or 0.0) / 1000.0})
-            i += 1
-            if i > progress.tasks[0].total:
-                progress.update(task, total=i + 1)
-            progress.update(task, advance=1, info=f"views {views_flown}  targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
+                    feed.stop(sp.position, _heading_of(rots[0]), i, progress.tasks[0].total)
+                    if target is not None and (not feed.decisions or not feed.decisions[-1].startswith(f"stop {i}:")):
+                        feed.decisions.append(f"stop {i}: {sp.mode}, target {int(target.id)}")
+                    feed.state([], target, tracker.done + tracker.queue,
+                               {"perception_frame": float(np.mean(frame_times)) if frame_times else 0.0,
+                                "nbv_step": float(rec.get("nbv_ms") or 0.0) / 1000.0})
+                i += 1
+                if i > progress.tasks[0].total:
+                    progress.update(task, total=i + 1)
+                progress.update(task, advance=1, info=f"views {views_flown}  targets {len(tracker.done) + (tracker.current is not None) + len(tracker.queue)}")
+        except KeyboardInterrupt:  # the operator stopped it: keep what was flown
+            aborted = "interrupted by the operator"
+            journal.record("rehearsal_aborted", reason=aborted, stop=i)
+        except Exception as exc:  # a fault in planning or tracking: land, keep the results, then say so
+            aborted = f"{type(exc).__name__}: {exc}"
+            journal.record("rehearsal_error", stop=i, error=repr(exc), traceback=traceback.format_exc(limit=12))
     vehicle.return_home()
     if feed is not None:
         feed.stop(home, 0.0, i, i, state="landed")
@@ -332,8 +350,14 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     # ---------------------------------------------------------------- results
     from perception.track import confirmation_log, reported_targets
 
-    targets = reported_targets(tracker, cfg.perception, perception)
-    journal.record("confirmation", areas=confirmation_log(tracker))
+    try:
+        targets = reported_targets(tracker, cfg.perception, perception)
+        journal.record("confirmation", areas=confirmation_log(tracker))
+    except Exception as exc:  # the areas as tracked, unconfirmed, rather than no result at all
+        targets = [t for t in tracker.done + ([tracker.current] if tracker.current is not None else []) + tracker.queue
+                   if getattr(t, "hull_vertices", None) is not None and len(t.hull_vertices) >= 4]
+        journal.record("confirmation_error", error=repr(exc), traceback=traceback.format_exc(limit=12),
+                       reported="tracked areas, unconfirmed")
     hulls = [(t.hull_vertices, t.hull_faces) for t in targets]
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array
@@ -356,6 +380,10 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         "home_enu": [round(float(c), 3) for c in home],
         "view_plane": plane,
     }
+    if aborted is not None:
+        summary["aborted"] = {"reason": aborted, "at_stop": int(i)}
+    if frame_faults:
+        summary["frame_faults"] = int(frame_faults)
     if planner is not None:
         summary["planner"] = {"modes": planner.mode_counts, "explored": [{k: v for k, v in e.items() if k != "hull"} for e in planner.explored],
                               "prior_seen_fraction": round(planner.prior_seen_fraction, 4),
@@ -370,8 +398,17 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     if report:
         from mission.report import write_report
 
-        write_report(out, bundle, summary, plan_positions=plan_xy, home=home, track=track[:, 1:],
-                     stops=flown_stops, hulls=hulls, properties=[t.properties() for t in targets])
+        try:
+            write_report(out, bundle, summary, plan_positions=plan_xy, home=home, track=track[:, 1:],
+                         stops=flown_stops, hulls=hulls, properties=[t.properties() for t in targets])
+        except Exception as exc:  # the figures are a view of the results, which are written
+            console.print(f"[yellow]the HTML report could not be written ({exc!r}); the results are in {out}[/yellow]")
+    if aborted == "interrupted by the operator":
+        console.print(f"[yellow]interrupted at stop {i}[/]: {views_flown} views, {len(records)} changes so far -> {out}")
+        raise KeyboardInterrupt
+    if aborted is not None:
+        raise RevisitError(f"the rehearsal stopped at stop {i} after an error ({aborted}); what it had flown and "
+                           f"found is in {out} (summary.json 'aborted', the traceback in log.jsonl)")
     console.print(f"[green]done[/]: {views_flown} views, {length:.0f} m, {vehicle.time_s:.0f} s flight, "
                   f"{len(records)} changes -> {out}")
     return summary

@@ -142,6 +142,68 @@ def test_rehearsal_user_errors(scene_and_config, tmp_path):
         run_rehearsal(root, cfg, tmp_path / "flight")
 
 
+def _records(out, kind):
+    return [r for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if r["kind"] == kind]
+
+
+def test_a_fault_on_one_frame_does_not_end_the_rehearsal(scene_and_config, tmp_path, monkeypatch):
+    """Perception raising something other than FrameError on one frame (a bug, a library
+    edge case on an unseen scene): that frame is journalled with its traceback and the
+    flight goes on to write every result."""
+    from mission.rehearsal import run_rehearsal
+    from perception.pipeline import ChangePerception
+
+    original = ChangePerception.process
+
+    def process(self, frame):
+        if frame.view_id == 2:
+            raise IndexError("index 7 is out of bounds for axis 0 with size 7")
+        return original(self, frame)
+
+    monkeypatch.setattr(ChangePerception, "process", process)
+    root, cfg, _ = scene_and_config
+    out = tmp_path / "out"
+    s = run_rehearsal(root, cfg, out, max_stops=3, quiet=True, report=False)
+    assert s["frame_faults"] == 1 and "aborted" not in s
+    assert s["stops_flown"] == 3 and s["views_flown"] > 2  # the faulty frame among them
+    err = _records(out, "frame_error")
+    assert [e["view_id"] for e in err] == [2] and "IndexError" in err[0]["error"] and "process" in err[0]["traceback"]
+    assert len(list((out / "frames").glob("*.jpg"))) == s["views_flown"] == len(_records(out, "frame"))
+    assert json.loads((out / "summary.json").read_text())["frame_faults"] == 1
+
+
+def test_a_fault_in_planning_lands_and_keeps_the_results(scene_and_config, tmp_path, monkeypatch):
+    """The planner raising at the third stop ends the flight, but the result folder is
+    whole (summary.json says why it ended), and the error names the folder."""
+    from mission.errors import RevisitError
+    from mission.rehearsal import run_rehearsal
+    from planning.online import OnlinePlanner
+
+    original = OnlinePlanner.observe
+    calls = []
+
+    def observe(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise ZeroDivisionError("boom")
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(OnlinePlanner, "observe", observe)
+    root, cfg, _ = scene_and_config
+    out = tmp_path / "out"
+    with pytest.raises(RevisitError, match=r"stopped at stop 2 .*ZeroDivisionError: boom.*" + str(out.name)):
+        run_rehearsal(root, cfg, out, quiet=True, report=False)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["aborted"] == {"reason": "ZeroDivisionError: boom", "at_stop": 2}
+    assert s["stops_flown"] == 3 and s["path_length_m"] > 0  # the third stop was flown, then planning failed
+    assert len(list((out / "frames").glob("*.jpg"))) == s["views_flown"]
+    for name in ("path.geojson", "changes.geojson", "log.jsonl"):
+        assert (out / name).is_file(), name
+    err = _records(out, "rehearsal_error")
+    assert len(err) == 1 and "observe" in err[0]["traceback"]
+    assert _records(out, "end")  # the journal was closed properly
+
+
 def test_replay_reproduces_the_flight_and_applies_a_new_config(scene_and_config, flown, tmp_path):
     """``revisit replay``: the flight's frames through perception and the tracker again.
     With the flight's own config it gives the flight's hulls; a config that changes
