@@ -133,7 +133,7 @@ def evaluate_result(out_dir: Path, scene: Path, iou_min: float = 0.1) -> Evaluat
     from planning.scene import load_bundle
 
     summary, det = load_result_hulls(out_dir)
-    bundle = load_bundle(scene, with_t2=False)
+    bundle = load_bundle(scene, with_t2=False, with_textures=False)
     if not bundle.changes:
         raise RevisitError(f"{scene}: the scene bundle lists no ground-truth changes to evaluate against")
     gt = [(c.vertices, c.faces) for c in bundle.changes]

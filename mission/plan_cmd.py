@@ -89,9 +89,13 @@ def run_plan(scene_dir: Path, config: Path | None, out: Path) -> dict:
                   TimeElapsedColumn(), console=console, transient=False) as progress:
         task = progress.add_task("loading scene", total=len(stages))
         t0 = time.perf_counter()
-        bundle = load_bundle(scene_dir, with_t2=False, with_changes=False)
+        bundle = load_bundle(scene_dir, with_t2=False, with_changes=False, with_textures=False)
         mesh = bundle.t1
-        log("scene_loaded", name=bundle.name, faces=mesh.n_faces, seconds=round(time.perf_counter() - t0, 3))
+        log("scene_loaded", name=bundle.name, faces=mesh.n_faces, labels=mesh.label_shares(),
+            seconds=round(time.perf_counter() - t0, 3))
+        if bundle.label_warning:
+            console.print(f"[yellow]{bundle.label_warning}[/yellow]")
+            log("label_warning", warning=bundle.label_warning)
 
         home = np.asarray(cfg.vehicle.home_enu, dtype=np.float64) if cfg.vehicle.home_enu is not None else default_home(mesh)
         check_envelope(cfg, home, float(mesh.bounds[1, 2]))

@@ -169,7 +169,10 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     (out / MARKER).write_text(json.dumps({"scene": str(scene_dir), "method": method}))
     dump_config(cfg, out / "config.resolved.yaml")
     journal = Journal(out)
-    journal.record("start", scene=bundle.name, method=method, scene_dir=str(scene_dir))
+    journal.record("start", scene=bundle.name, method=method, scene_dir=str(scene_dir), labels=bundle.t1.label_shares())
+    if bundle.label_warning:
+        console.print(f"[yellow]{bundle.label_warning}[/yellow]")
+        journal.record("label_warning", warning=bundle.label_warning)
     for note in bundle.texture_notes:  # planning.texture_budget: the scene's textures did not fit
         console.print(f"[yellow]textures {note}[/yellow]")
         journal.record("textures_reduced", note=note)

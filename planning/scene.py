@@ -120,6 +120,13 @@ class Mesh:
         tri = self.triangles
         return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
+    def label_shares(self) -> dict[str, float]:
+        """Share of the surface area per label (the labels present only)."""
+        area = self.face_areas
+        total = float(area.sum()) or 1.0
+        per = np.bincount(self.face_labels.astype(np.int64), weights=area, minlength=len(LABELS))
+        return {LABELS[i]: round(float(per[i]) / total, 4) for i in range(len(LABELS)) if per[i] > 0}
+
     @property
     def bounds(self) -> np.ndarray:
         """``(2, 3)`` min and max corner."""
@@ -180,6 +187,18 @@ class SceneBundle:
     def extent_xy(self) -> np.ndarray:
         """``(2, 2)`` xy min/max of the T1 mesh."""
         return self.t1.bounds[:, :2]
+
+    @property
+    def label_warning(self) -> str | None:
+        """A warning when T1 has no face labelled building (every building rule -- the
+        40 m priors, the completion of changed buildings, the street grid of new
+        footprints -- then has nothing to work with), else None."""
+        if "building" in self.t1.label_shares():
+            return None
+        how = (self.manifest.get("labels") or {}).get("from", "names")
+        return (f"{self.root / 'scene.yaml'}: T1 has no face labelled building (labels.from: {how}; shares "
+                f"{self.t1.label_shares()}); check the labels: changes are still detected, but building priors "
+                f"and completion do not apply")
 
     @property
     def texture_notes(self) -> list[str]:
@@ -299,12 +318,13 @@ def _material_of(visual, cache: dict[int, int], materials: list[Material], pendi
 
 
 def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path | None = None,
-              texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB) -> Mesh:
+              texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB, with_textures: bool = True) -> Mesh:
     """Load a labelled mesh (GLB/glTF, OBJ+MTL, PLY) into a ``Mesh`` in ENU metres.
 
     ``labels_spec`` is the manifest's ``labels`` mapping (from: names | face_property |
     points). Faces with no label are terrain. The decoded textures fit
-    ``texture_budget_mb`` (``planning.texture_budget``; None: kept whole).
+    ``texture_budget_mb`` (``planning.texture_budget``; None: kept whole);
+    ``with_textures=False`` decodes none (planning and evaluation never render).
     """
     import trimesh
 
@@ -390,7 +410,7 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
     if not np.isfinite(mesh.vertices).all():
         raise SceneError(f"{path}: the mesh has non-finite vertex coordinates")
     try:
-        _decode_textures(mesh, pending, texture_budget_mb)
+        _decode_textures(mesh, pending if with_textures else {}, texture_budget_mb)
     except SceneError as exc:
         raise SceneError(f"{path}: {exc}") from None
     if source == "points":
@@ -481,9 +501,10 @@ def _point_labels(mesh: Mesh, labels_spec: dict[str, Any], root: Path) -> np.nda
 
 
 def load_bundle(root: str | Path, *, with_t2: bool = True, with_changes: bool = True,
-                texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB) -> SceneBundle:
+                texture_budget_mb: float | None = DEFAULT_TEXTURE_BUDGET_MB, with_textures: bool = True) -> SceneBundle:
     """Load a scene bundle folder exactly as ``shared/design/scene-bundle.md`` specifies;
-    each mesh's decoded textures fit ``texture_budget_mb`` (``planning.texture_budget``)."""
+    each mesh's decoded textures fit ``texture_budget_mb`` (``planning.texture_budget``;
+    ``with_textures=False``: none decoded, for planning and evaluation)."""
     root = Path(root)
     data = _read_manifest(root)
     labels_spec = data.get("labels") or {"from": "names"}
@@ -496,10 +517,10 @@ def load_bundle(root: str | Path, *, with_t2: bool = True, with_changes: bool = 
         raise SceneError(f"{root / 'scene.yaml'}: origin lat/lon/alt must be numbers") from None
     if not (-90 <= geo.lat <= 90 and -180 <= geo.lon <= 180):
         raise SceneError(f"{root / 'scene.yaml'}: origin lat/lon out of range: {geo}")
-    t1 = load_mesh(root / str(data["t1"]), labels_spec, root, texture_budget_mb)
+    t1 = load_mesh(root / str(data["t1"]), labels_spec, root, texture_budget_mb, with_textures)
     t2 = None
     if with_t2 and data.get("t2"):
-        t2 = load_mesh(root / str(data["t2"]), labels_spec, root, texture_budget_mb)
+        t2 = load_mesh(root / str(data["t2"]), labels_spec, root, texture_budget_mb, with_textures)
     changes: list[GroundTruthChange] = []
     if with_changes:
         for i, ch in enumerate(data.get("changes") or []):

@@ -121,3 +121,19 @@ def test_the_budget_is_a_validated_config_key(tmp_path):
     ok.write_text("perception:\n  texture_budget_mb: null\n")
     assert load_config(ok).perception.texture_budget_mb is None
     assert load_config(None).perception.texture_budget_mb == 2048.0
+
+
+def test_planning_loads_no_texture_and_a_scene_without_buildings_is_flagged(tmp_path, box_bundle):
+    from planning.scene import load_bundle
+
+    b = load_bundle(box_bundle)
+    assert any(m.texture is not None for m in b.t1.materials) and b.label_warning is None
+    assert set(b.t1.label_shares()) >= {"terrain", "building"}
+    bare = load_bundle(box_bundle, with_textures=False)
+    assert all(m.texture is None for m in bare.t1.materials)
+    assert np.array_equal(bare.t1.vertices, b.t1.vertices) and np.array_equal(bare.t1.face_labels, b.t1.face_labels)
+    glb = path = _two_quads_glb(tmp_path / "t1.glb")
+    (tmp_path / "scene.yaml").write_text("name: flat\norigin: {lat: 60.0, lon: 24.0, alt: 0.0}\nt1: t1.glb\n")
+    flat = load_bundle(tmp_path)
+    assert glb == path and flat.t1.label_shares() == {"terrain": 1.0}
+    assert "no face labelled building" in flat.label_warning and "labels.from: names" in flat.label_warning
