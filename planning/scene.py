@@ -281,7 +281,8 @@ def _decode_textures(mesh: "Mesh", pending: dict[int, Any], budget_mb: float | N
         before = sum(3 * w * h for w, h in sizes) / 1e6
         after = sum(a.nbytes for a in arrays) / 1e6
         mesh.texture_notes.append(
-            f"{len(reduced)} of {len(images)} textures reduced to fit {budget_mb:g} MB "
+            f"{len(reduced)} of {len(images)} textures reduced to fit "
+            f"{'the renderer side limit of ' + str(tb.MAX_SIDE) + ' px' if budget_mb is None else f'{budget_mb:g} MB'} "
             f"({before:.0f} -> {after:.0f} MB decoded; factors {sorted({r.k for r, _ in reduced})}, "
             f"finest texel kept {min(r.texel_m * r.k for r in plan):.3f} m)")
 

@@ -137,3 +137,16 @@ def test_planning_loads_no_texture_and_a_scene_without_buildings_is_flagged(tmp_
     flat = load_bundle(tmp_path)
     assert glb == path and flat.t1.label_shares() == {"terrain": 1.0}
     assert "no face labelled building" in flat.label_warning and "labels.from: names" in flat.label_warning
+
+
+def test_without_a_budget_only_the_side_limit_reduces():
+    from planning.scene import Material, Mesh, _decode_textures
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]], float)
+    m = Mesh(v, np.array([[0, 1, 2]], np.int32), np.zeros(1, np.int8), np.zeros(1, np.int32),
+             np.array([[0, 0], [1, 0], [1, 1]], np.float32), np.ones((3, 4), np.float32),
+             [Material("t", np.ones(4, np.float32)), Material("u", np.ones(4, np.float32))], np.zeros(1, np.int32), ["t"])
+    wide, small = PIL.Image.fromarray(np.zeros((8, 40000, 3), np.uint8)), PIL.Image.fromarray(np.zeros((64, 64, 3), np.uint8))
+    _decode_textures(m, {0: wide, 1: small}, None)
+    assert m.materials[0].texture.shape == (2, 10000, 3) and m.materials[1].texture.shape == (64, 64, 3)
+    assert "1 of 2 textures reduced to fit the renderer side limit of 16384 px" in m.texture_notes[0]
