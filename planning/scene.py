@@ -10,6 +10,8 @@ boundary (pymap3d, WGS84 ellipsoid; altitudes are AMSL metres as in the manifest
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -287,6 +289,47 @@ def _decode_textures(mesh: "Mesh", pending: dict[int, Any], budget_mb: float | N
             f"finest texel kept {min(r.texel_m * r.k for r in plan):.3f} m)")
 
 
+@contextlib.contextmanager
+def _dropped_images():
+    """Collect what trimesh's glTF reader says, at debug level only, when it leaves an
+    image out (KTX2 / Basis textures it cannot decode, an image PIL cannot open, a URI it
+    cannot resolve): the mesh then loads untextured with no error, so the loader says so
+    in ``Mesh.texture_notes`` instead. Yields the list of reasons, one per image."""
+    reasons: list[str] = []
+
+    class _Catch(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            msg = record.getMessage()
+            if "ktx2" in msg:
+                reasons.append("KTX2 texture, unsupported")
+            elif "failed to load image" in msg:
+                reasons.append("image data PIL cannot open")
+            elif "unable to load image" in msg:
+                reasons.append("image URI not found")
+
+    from trimesh.util import log as logger  # the glTF reader's logger ("trimesh.util")
+
+    level, propagate, shown = logger.level, logger.propagate, logger.getEffectiveLevel()
+
+    class _Forward(logging.Handler):  # what the application's handlers saw before, no more
+        def emit(self, record: logging.LogRecord) -> None:
+            if record.levelno >= shown and propagate and logger.parent is not None:
+                logger.parent.handle(record)
+
+    handlers = [_Catch(logging.DEBUG), _Forward(logging.DEBUG)]
+    for h in handlers:
+        logger.addHandler(h)
+    logger.setLevel(logging.DEBUG)
+    logger.propagate = False
+    try:
+        yield reasons
+    finally:
+        for h in handlers:
+            logger.removeHandler(h)
+        logger.setLevel(level)
+        logger.propagate = propagate
+
+
 def _material_of(visual, cache: dict[int, int], materials: list[Material], pending: dict[int, Any]) -> tuple[int, str | None]:
     """The index of ``visual``'s material in ``materials`` (added on first sight) and its
     name; a base colour texture is left undecoded in ``pending`` (material index -> PIL
@@ -336,7 +379,8 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
     if not path.is_file():
         raise SceneError(f"{path}: mesh file not found")
     try:
-        loaded = trimesh.load(str(path), force="scene", process=False)
+        with _dropped_images() as dropped:
+            loaded = trimesh.load(str(path), force="scene", process=False)
     except Exception as exc:  # trimesh raises many kinds on corrupt files
         raise SceneError(f"{path}: cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
 
@@ -410,6 +454,10 @@ def load_mesh(path: Path, labels_spec: dict[str, Any] | None = None, root: Path 
     )
     if not np.isfinite(mesh.vertices).all():
         raise SceneError(f"{path}: the mesh has non-finite vertex coordinates")
+    if with_textures and dropped:
+        mesh.texture_notes.append(
+            f"{len(dropped)} image(s) the loader could not open and left out ({'; '.join(sorted(set(dropped)))}): "
+            f"their faces render in their base colour only, untextured")
     try:
         _decode_textures(mesh, pending if with_textures else {}, texture_budget_mb)
     except SceneError as exc:

@@ -150,3 +150,48 @@ def test_without_a_budget_only_the_side_limit_reduces():
     _decode_textures(m, {0: wide, 1: small}, None)
     assert m.materials[0].texture.shape == (2, 10000, 3) and m.materials[1].texture.shape == (64, 64, 3)
     assert "1 of 2 textures reduced to fit the renderer side limit of 16384 px" in m.texture_notes[0]
+
+
+def _glb_patched(src, dst, patch_json=None, patch_bin=None):
+    """``src`` GLB rewritten with its JSON chunk passed through ``patch_json`` (dict ->
+    None) and its binary chunk through ``patch_bin`` (bytearray -> None)."""
+    import json
+    import struct
+
+    data = src.read_bytes()
+    n_json = struct.unpack_from("<I", data, 12)[0]
+    header = json.loads(data[20:20 + n_json])
+    binary = bytearray(data[20 + n_json + 8:])
+    if patch_json:
+        patch_json(header)
+    if patch_bin:
+        patch_bin(binary)
+    js = json.dumps(header).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(binary), 0x004E4942) + bytes(binary)
+    dst.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+    return dst
+
+
+@pytest.mark.parametrize("how", ["ktx2", "garbage"])
+def test_an_image_trimesh_leaves_out_is_noted_not_silently_dropped(tmp_path, how):
+    """trimesh's glTF reader drops a KTX2 texture, or bytes PIL cannot open, with a debug
+    message only: the loader says so, and the other texture still loads."""
+    src = _two_quads_glb(tmp_path / "t1.glb", jpeg=False)
+    assert load_mesh(src).texture_notes == []
+
+    def ktx2(h):
+        h["images"][0]["mimeType"] = "image/ktx2"
+
+    def garbage(b):
+        i = b.find(b"\x89PNG")
+        b[i:i + 4] = b"XXXX"
+
+    bad = _glb_patched(src, tmp_path / "bad.glb", patch_json=ktx2 if how == "ktx2" else None,
+                       patch_bin=garbage if how == "garbage" else None)
+    m = load_mesh(bad)
+    assert sum(x.texture is not None for x in m.materials) == 1
+    want = "KTX2 texture, unsupported" if how == "ktx2" else "image data PIL cannot open"
+    assert len(m.texture_notes) == 1 and "1 image(s) the loader could not open" in m.texture_notes[0]
+    assert want in m.texture_notes[0]
+    assert load_mesh(bad, with_textures=False).texture_notes == []  # planning never renders: nothing to say
