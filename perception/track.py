@@ -478,13 +478,15 @@ class TargetTracker:
     """Algorithm 1 lines 10-16 with a queue (module docstring)."""
 
     def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
-                 stronger: float = 1.25, refine_off_nadir_deg: float = 40.0, union_excavations: bool = True):
+                 stronger: float = 1.25, refine_off_nadir_deg: float = 40.0, union_excavations: bool = True,
+                 partial_inside: float = 0.9):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
             raise ValueError(f"min_updates must be >= 1, got {min_updates}")
         self.phi = float(phi)
         self.stronger = float(stronger)
+        self.partial_inside = float(partial_inside)
         self.refine_off_nadir_deg = float(refine_off_nadir_deg)
         self.union_excavations = bool(union_excavations)
         self.gap_m = float(gap_m)
@@ -566,11 +568,14 @@ class TargetTracker:
         """The paper's rule on an associated pair."""
         if iou < self.phi or self._pit_union(t, c):
             new = self._union(t, c, f"union iou={iou:.2f}" + (" excavation" if iou >= self.phi else ""))
-        elif c.volume < 0.5 * t.volume and _support(c) < t.support:
-            # a partial view (less than half the volume on less evidence) does not replace a
-            # fuller reconstruction of the same area: the rule's 'newest is best' holds for
-            # views of the whole area, not for the edge of the footprint (measured on two
-            # demo flights: the added building's hull ended at a third of its volume)
+        elif _support(c) < t.support and (c.volume < 0.5 * t.volume or containment(c.points, t.points) >= self.partial_inside):
+            # a partial view (less evidence, and less than half the volume or lying inside the
+            # area's hull) does not replace a fuller reconstruction of the same area: the
+            # rule's 'newest is best' holds for views of the whole area, not for the edge of
+            # the footprint (measured on two demo flights: the added building's hull ended at
+            # a third of its volume), nor for views that no longer see its new roof (a raised
+            # building explored away from overhead: one replacement at a time, each above
+            # half the volume, its hull fell to the old building's, 21 962 -> 9 377 m^3)
             new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
                           seen_from=_cameras(t.seen_from, c.cameras))
         else:

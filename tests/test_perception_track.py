@@ -228,6 +228,31 @@ def test_a_partial_view_on_less_evidence_does_not_replace_the_current_target():
     assert t.points[:, 1].max() < 8 and "replace" in t.history[-1]
 
 
+def test_views_that_no_longer_see_the_new_roof_do_not_wear_a_raised_building_down():
+    # a raised building: the roof at 25 m seen from overhead (T2 points and the old building)
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    raised = ChangeCluster(box_points([0, 0, 0], [30, 30, 25]), "mixed", evidence={"points": 1400})
+    raised.volume = 30 * 30 * 25
+    tr.update([raised], OVER)
+    # views further off see only the old building inside the diff masks, each cluster above
+    # half the volume of the last (IoU >= phi) and on fewer points: none replaces it
+    for seed, (top, n) in enumerate([(17.0, 800), (13.0, 700), (10.0, 600)], start=1):
+        lower = ChangeCluster(box_points([0, 0, 0], [30, 30, top], seed=seed), "removed", evidence={"points": n})
+        lower.volume = 30 * 30 * top
+        t = tr.update([lower], OVER)
+        assert t.points[:, 2].max() > 24 and "keep" in t.history[-1], t.history
+    # a lower hull on more evidence is the newer reconstruction: it replaces (a roof that was
+    # a facade's spill, seen for what it is from overhead)
+    lower.evidence = {"points": 2000}
+    t = tr.update([lower], OVER)
+    assert t.points[:, 2].max() < 10.5 and "replace" in t.history[-1]
+    # a cluster reaching out of the hull is not a partial view of it: it replaces as before
+    wider = ChangeCluster(box_points([0, 0, 0], [36, 30, 10], seed=9), "removed", evidence={"points": 900})
+    wider.volume = 36 * 30 * 10
+    t = tr.update([wider], OVER)
+    assert t.points[:, 0].max() > 35 and "replace" in t.history[-1]
+
+
 def _cams(x, n=4):
     return np.array([[x, y, 120.0] for y in np.linspace(-10.0, 20.0, n)])
 
@@ -556,7 +581,8 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
 
     from mission.flight_state import tracker_from_dict, tracker_to_dict
 
-    tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2, stronger=1.5, refine_off_nadir_deg=30.0)
+    tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2, stronger=1.5, refine_off_nadir_deg=30.0,
+                      partial_inside=0.8)
     roof = box_points([0, 0, 14], [10, 10, 15])
     whole = lambda seed: np.concatenate([roof, box_points([0, 0, 0], [20, 20, 15], seed=seed)])
     ghost = ChangeCluster(box_points([60, 0, 0], [70, 10, 10], seed=9), "removed")
@@ -570,14 +596,16 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     split = tr.split_ids(t.id, 2)
 
     back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
-    assert (back.min_updates, back.tentative_frames, back.stronger, back.refine_off_nadir_deg) == (2, 2, 1.5, 30.0)
+    assert (back.min_updates, back.tentative_frames, back.stronger, back.refine_off_nadir_deg,
+            back.partial_inside) == (2, 2, 1.5, 30.0, 0.8)
     r = back.current
     np.testing.assert_allclose(r.core, t.core, atol=1e-3)
     assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7 and r.trim == t.trim
     assert back.split_ids(t.id, 2) == split  # the parts keep their ids when the result is written again
 
     legacy = json.loads(json.dumps(tracker_to_dict(tr)))  # a log written before these keys existed
-    for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "frame", "seen", "split_ids"):
+    for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "partial_inside", "frame", "seen",
+              "split_ids"):
         del legacy[k]
     for k in ("core", "confirmation", "split_of", "footprint", "trim"):
         del legacy["current"][k]
@@ -585,6 +613,7 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     assert old.current.id == t.id and len(old.current.core) == 0 and old.current.confirmation is None
     assert old.current.trim is None
     assert old.min_updates == TargetTracker().min_updates and old._frame == 0
+    assert old.partial_inside == TargetTracker().partial_inside
 
     for k in (tr, back):  # the ghost, seen once two frames ago, is forgotten by both
         k.update([], OVER)
