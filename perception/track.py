@@ -488,6 +488,8 @@ class TargetTracker:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
             raise ValueError(f"min_updates must be >= 1, got {min_updates}")
+        if not 0 < partial_inside <= 1:
+            raise ValueError(f"partial_inside must be in (0, 1], got {partial_inside}")
         self.phi = float(phi)
         self.stronger = float(stronger)
         self.partial_inside = float(partial_inside)

@@ -257,6 +257,8 @@ def test_views_that_no_longer_see_the_new_roof_do_not_wear_a_raised_building_dow
     same.volume = 36 * 30 * 10
     t = tr.update([same], OVER)
     assert "replace" in t.history[-1] and t.support == 500, t.history
+    with pytest.raises(ValueError, match="partial_inside"):
+        TargetTracker(partial_inside=1.5)
 
 
 def _cams(x, n=4):
