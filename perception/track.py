@@ -453,10 +453,6 @@ def hidden_by_new_structure(target: Target, occluders: list, min_hidden: float =
     return hidden_views >= min_hidden * len(target.seen_from)
 
 
-#: a cluster this close to the current hull (volume IoU) is a fresh reconstruction of it
-_SAME_HULL_IOU = 0.9
-
-
 def _support(c: ChangeCluster) -> int:
     return int(c.evidence.get("points", len(c.points))) if getattr(c, "evidence", None) else int(len(c.points))
 
@@ -574,8 +570,7 @@ class TargetTracker:
         """The paper's rule on an associated pair."""
         if iou < self.phi or self._pit_union(t, c):
             new = self._union(t, c, f"union iou={iou:.2f}" + (" excavation" if iou >= self.phi else ""))
-        elif _support(c) < t.support and (c.volume < 0.5 * t.volume or (
-                iou < _SAME_HULL_IOU and containment(c.points, t.points) >= self.partial_inside)):
+        elif _support(c) < t.support and (c.volume < 0.5 * t.volume or containment(c.points, t.points) >= self.partial_inside):
             # a partial view (less evidence, and less than half the volume or lying inside the
             # area's hull) does not replace a fuller reconstruction of the same area: the
             # rule's 'newest is best' holds for views of the whole area, not for the edge of
@@ -583,9 +578,9 @@ class TargetTracker:
             # a third of its volume), nor for views that no longer see its new roof (a raised
             # building explored away from overhead: one replacement at a time, each above
             # half the volume, its hull fell to the old building's, 21 962 -> 9 377 m^3). A
-            # cluster that reproduces the hull (IoU >= _SAME_HULL_IOU) still replaces it: it only
-            # refreshes the evidence, and keeping the old count let a wrong union outlive the
-            # views that would have undone it (seed 13's replay, a new tower joined to a ghost)
+            # cluster reproducing the hull keeps it too, with its best evidence count; letting
+            # such a cluster replace (IoU >= 0.9) was tried and flew worse on four scenes
+            # (docs/perception.md, "A raised building worn down")
             new = replace(t, history=t.history + [f"keep iou={iou:.2f} partial"],
                           seen_from=_cameras(t.seen_from, c.cameras))
         else:

@@ -251,12 +251,11 @@ def test_views_that_no_longer_see_the_new_roof_do_not_wear_a_raised_building_dow
     wider.volume = 36 * 30 * 10
     t = tr.update([wider], OVER)
     assert t.points[:, 0].max() > 35 and "replace" in t.history[-1]
-    # a cluster that reproduces the hull (IoU >= 0.9) on fewer points is a fresh reconstruction:
-    # it replaces, and the area's evidence count becomes its own
+    # a cluster that reproduces the hull on fewer points keeps it and its evidence count
     same = ChangeCluster(box_points([0, 0, 0], [36, 30, 10], seed=10), "removed", evidence={"points": 500})
     same.volume = 36 * 30 * 10
     t = tr.update([same], OVER)
-    assert "replace" in t.history[-1] and t.support == 500, t.history
+    assert "keep" in t.history[-1] and t.support == 900, t.history
     with pytest.raises(ValueError, match="partial_inside"):
         TargetTracker(partial_inside=1.5)
 
