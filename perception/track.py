@@ -570,7 +570,8 @@ class TargetTracker:
         """The paper's rule on an associated pair."""
         if iou < self.phi or self._pit_union(t, c):
             new = self._union(t, c, f"union iou={iou:.2f}" + (" excavation" if iou >= self.phi else ""))
-        elif _support(c) < t.support and (c.volume < 0.5 * t.volume or containment(c.points, t.points) >= self.partial_inside):
+        elif _support(c) < t.support and (c.volume < 0.5 * t.volume
+                                          or containment(c.points, t.points) >= self.partial_inside):
             # a partial view (less evidence, and less than half the volume or lying inside the
             # area's hull) does not replace a fuller reconstruction of the same area: the
             # rule's 'newest is best' holds for views of the whole area, not for the edge of
