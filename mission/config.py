@@ -106,6 +106,10 @@ class PerceptionConfig(StrictModel):
                               "its roof extent is added are not part of its hull")
     union_excavations: bool = Field(True, description="an excavation (ground dug out, nothing above it) grows by the "
                                     "union of its clusters whatever their IoU, an explored one too (not in the paper)")
+    cross_kind_gap_m: float = Field(0.0, ge=0, le=2.0, description="an 'added' cluster and a 'removed' area (or the "
+                                    "reverse) are one change area only when their hulls overlap or their points come "
+                                    "within this (same kinds: 2 m); a demolition and a new building on the next lot "
+                                    "are two changes (2.0: as before 2026-12-25)")
     min_change_width_m: float = Field(4.0, ge=0, description="reported change areas narrower than this in plan "
                                                              "(facade slivers) are dropped (0: off)")
     refute_m: float = Field(2.5, ge=0, description="a T1 point in a mask with a T2 point agreeing with T1 within this "

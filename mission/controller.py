@@ -558,7 +558,7 @@ class MissionController:
         else:
             self.planner = OnlinePlanner(self.prior, self.bundle.t1.raycasting_scene(), cfg.planning, cfg.camera, cfg.rig,
                                          self._planner_options(), start=self.home)
-            self.tracker = TargetTracker(phi=cfg.planning.phi, union_excavations=cfg.perception.union_excavations)
+            self.tracker = TargetTracker.from_config(cfg.planning.phi, cfg.perception)
             self.record("plan", prior_views=int(len(self.prior.views)), stops=int(self.prior.stop_positions.shape[0]),
                         seconds=round(prior_time, 3), length_m=round(float(self.prior.length), 2))
             nxt = await self._core(self._next_view)

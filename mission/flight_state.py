@@ -48,7 +48,7 @@ def tracker_to_dict(tracker) -> dict:
     return {"phi": tracker.phi, "gap_m": tracker.gap_m, "union_excavations": tracker.union_excavations,
             "min_updates": tracker.min_updates, "tentative_frames": tracker.tentative_frames,
             "stronger": tracker.stronger, "refine_off_nadir_deg": tracker.refine_off_nadir_deg,
-            "partial_inside": tracker.partial_inside,
+            "partial_inside": tracker.partial_inside, "cross_kind_gap_m": tracker.cross_kind_gap_m,
             "next_id": int(tracker._next_id), "frame": int(tracker._frame),
             "seen": {str(k): int(v) for k, v in tracker._seen.items()},
             "split_ids": {str(k): [int(i) for i in v] for k, v in tracker._split_ids.items()},
@@ -78,7 +78,8 @@ def tracker_from_dict(d: dict):
                        tentative_frames=int(d.get("tentative_frames", defaults.tentative_frames)),
                        stronger=float(d.get("stronger", defaults.stronger)),
                        refine_off_nadir_deg=float(d.get("refine_off_nadir_deg", defaults.refine_off_nadir_deg)),
-                       partial_inside=float(d.get("partial_inside", defaults.partial_inside)))
+                       partial_inside=float(d.get("partial_inside", defaults.partial_inside)),
+                       cross_kind_gap_m=float(d.get("cross_kind_gap_m", defaults.cross_kind_gap_m)))
     tr._next_id = int(d["next_id"])
     tr._frame = int(d.get("frame", 0))
     tr._seen = {int(k): int(v) for k, v in d.get("seen", {}).items()}

@@ -220,7 +220,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         feed.site(Path(bundle.root))
         feed.plan(prior_path.stop_positions if prior_path is not None else np.array([sp_.position for sp_ in plan_stops]))
     perception = ChangePerception(bundle.t1, cam, cfg.perception, t1_lighting=bundle.t1_lighting)
-    tracker = TargetTracker(phi=P.phi, union_excavations=cfg.perception.union_excavations)
+    tracker = TargetTracker.from_config(P.phi, cfg.perception)
     simcam = _camera_for(bundle, cfg)
     vehicle = KinematicVehicle(cfg.vehicle, home)
     if cfg.simulation.vehicle_pose == "mavlink":  # the hold as a MAVLink vehicle reports it (see SimulationConfig)

@@ -162,7 +162,7 @@ def run_replay(result_dir: Path, out: Path, *, scene_dir: Path | None = None, co
     journal = Journal(out)
     journal.record("replay_start", replay_of=str(src), scene_dir=str(scene_dir), config=str(config), frames=n_frames)
     perception = ChangePerception(bundle.t1, cfg.camera, cfg.perception, t1_lighting=bundle.t1_lighting)
-    tracker = TargetTracker(phi=cfg.planning.phi, union_excavations=cfg.perception.union_excavations)
+    tracker = TargetTracker.from_config(cfg.planning.phi, cfg.perception)
     frame_times: list[float] = []
     done, errors = 0, 0
     total = n_frames if max_frames is None else min(n_frames, max_frames)

@@ -12,7 +12,10 @@ Revisit therefore first *associates*, then applies the paper's rule:
   building from different views share almost no points but overlap in volume.
 - A new cluster P_j is associated with the current target when the volumes overlap
   (IoU > 0) or their point sets come within ``gap_m`` (a partial view of the same
-  building whose hull does not yet reach the old one).
+  building whose hull does not yet reach the old one); an 'added' cluster and a 'removed'
+  area (or the reverse) only when the volumes overlap or the points come within
+  ``cross_kind_gap_m`` (0 by default: a demolition and a new building next to it are two
+  changes).
 - Associated and IoU < phi: P^t = P^t u P^t_j (the new view adds an unseen part: grow).
   Associated and IoU >= phi: P^t = P^t_j (a fresh reconstruction of the same area from
   the latest, refined views replaces the older one: the paper's text).
@@ -479,7 +482,7 @@ class TargetTracker:
 
     def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
                  stronger: float = 1.25, refine_off_nadir_deg: float = 40.0, union_excavations: bool = True,
-                 partial_inside: float = 0.9):
+                 partial_inside: float = 0.9, cross_kind_gap_m: float = 0.0):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
@@ -492,6 +495,9 @@ class TargetTracker:
         self.refine_off_nadir_deg = float(refine_off_nadir_deg)
         self.union_excavations = bool(union_excavations)
         self.gap_m = float(gap_m)
+        if not 0 <= cross_kind_gap_m <= self.gap_m:
+            raise ValueError(f"cross_kind_gap_m must be in [0, gap_m={self.gap_m}], got {cross_kind_gap_m}")
+        self.cross_kind_gap_m = float(cross_kind_gap_m)
         self.min_updates = int(min_updates)
         self.tentative_frames = int(tentative_frames)
         self._frame = 0
@@ -504,6 +510,13 @@ class TargetTracker:
         self._split_ids: dict[int, list[int]] = {}
         self.checked: list[Target] | None = None
         """the areas ``reported_targets`` last checked (with any split by building)"""
+
+    @classmethod
+    def from_config(cls, phi: float, perception) -> "TargetTracker":
+        """The tracker of a flight: ``phi`` (``planning.phi``) and the tracking keys of a
+        ``mission.config.PerceptionConfig`` (``union_excavations``, ``cross_kind_gap_m``)."""
+        return cls(phi=phi, union_excavations=perception.union_excavations,
+                   cross_kind_gap_m=perception.cross_kind_gap_m)
 
     def split_ids(self, area: int, n: int) -> list[int]:
         """``n`` ids for the parts cut from ``area`` beside the one that keeps its id: fresh
@@ -562,9 +575,15 @@ class TargetTracker:
         new.history = t.history + [note]
         return new
 
-    def _associated(self, t: Target, pts: np.ndarray) -> tuple[bool, float]:
-        iou = hull_iou(t.points, pts)
-        return (iou > 0 or min_gap(pts, t.points) <= self.gap_m), iou
+    def _associated(self, t: Target, c: ChangeCluster) -> tuple[bool, float]:
+        """The pair is one change area: the hull volumes overlap, or the point sets come
+        within ``gap_m`` -- within ``cross_kind_gap_m`` when one is 'added' and the other
+        'removed' (a demolished building and a new one on the next lot are two changes;
+        measured on a replayed flight: a ghost 'removed' area joined a new 62 m tower 2 m
+        away, one 50 587 m^3 hull for both, docs/perception.md "Opposite kinds")."""
+        iou = hull_iou(t.points, c.points)
+        gap = self.cross_kind_gap_m if {t.kind, c.kind} == {"added", "removed"} else self.gap_m
+        return (iou > 0 or min_gap(c.points, t.points) <= gap), iou
 
     def _apply_rule(self, t: Target, c: ChangeCluster, iou: float) -> Target:
         """The paper's rule on an associated pair."""
@@ -604,12 +623,12 @@ class TargetTracker:
             if self._refine_done(c, touched):
                 continue
             if self._current is not None:
-                assoc, iou = self._associated(self._current, c.points)
+                assoc, iou = self._associated(self._current, c)
                 if assoc:
                     self._current = self._apply_rule(self._current, c, iou)
                     continue
             for k, q in enumerate(self._queue):
-                assoc, iou = self._associated(q, c.points)
+                assoc, iou = self._associated(q, c)
                 if assoc:
                     if q.id in touched:  # one update per area and frame
                         break
@@ -636,7 +655,7 @@ class TargetTracker:
         most of it (later, better placed views see more of it); it never re-opens the area
         for exploration. True when the cluster belonged to an explored area."""
         for k, d in enumerate(self._done):
-            assoc, iou = self._associated(d, c.points)
+            assoc, iou = self._associated(d, c)
             if assoc and self._off_nadir_deg(c.points) > self.refine_off_nadir_deg:
                 # seen from far and low: a facade's mask pixels back-project onto the roof
                 # plane in a strip up to h tan(angle) wide, and the roof is foreshortened;

@@ -129,11 +129,15 @@ def test_an_explored_area_is_refined_by_a_larger_view_but_never_reopened_or_grow
     # a smaller partial view does not shrink it
     tr.update([part], OVER)
     assert tr.done[0].points[:, 0].max() > 19
-    # a neighbour touching it (IoU 0) is neither merged into it nor queued
-    beside = ChangeCluster(box_points([21, 0, 0], [40, 20, 10], seed=6), "removed")
+    # a neighbour of its kind touching it (IoU 0) is neither merged into it nor queued
+    beside = ChangeCluster(box_points([21, 0, 0], [40, 20, 10], seed=6), "added")
     beside.volume = 19 * 20 * 10
     tr.update([beside], OVER)
     assert tr.done[0].points[:, 0].max() < 21 and tr.current is None and not tr.queue
+    # a demolition touching it is another change area (the opposite kind: cross_kind_gap_m)
+    beside.kind = "removed"
+    t = tr.update([beside], OVER)
+    assert tr.done[0].points[:, 0].max() < 21 and t is not None and t.kind == "removed"
 
 
 def test_final_targets_drop_small_and_contained_duplicates():
@@ -589,7 +593,7 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     from mission.flight_state import tracker_from_dict, tracker_to_dict
 
     tr = TargetTracker(phi=0.3, min_updates=2, tentative_frames=2, stronger=1.5, refine_off_nadir_deg=30.0,
-                      partial_inside=0.8)
+                      partial_inside=0.8, cross_kind_gap_m=1.0)
     roof = box_points([0, 0, 14], [10, 10, 15])
     whole = lambda seed: np.concatenate([roof, box_points([0, 0, 0], [20, 20, 15], seed=seed)])
     ghost = ChangeCluster(box_points([60, 0, 0], [70, 10, 10], seed=9), "removed")
@@ -604,15 +608,15 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
 
     back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
     assert (back.min_updates, back.tentative_frames, back.stronger, back.refine_off_nadir_deg,
-            back.partial_inside) == (2, 2, 1.5, 30.0, 0.8)
+            back.partial_inside, back.cross_kind_gap_m) == (2, 2, 1.5, 30.0, 0.8, 1.0)
     r = back.current
     np.testing.assert_allclose(r.core, t.core, atol=1e-3)
     assert r.confirmation == t.confirmation and r.footprint == t.footprint and r.split_of == 7 and r.trim == t.trim
     assert back.split_ids(t.id, 2) == split  # the parts keep their ids when the result is written again
 
     legacy = json.loads(json.dumps(tracker_to_dict(tr)))  # a log written before these keys existed
-    for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "partial_inside", "frame", "seen",
-              "split_ids"):
+    for k in ("min_updates", "tentative_frames", "stronger", "refine_off_nadir_deg", "partial_inside",
+              "cross_kind_gap_m", "frame", "seen", "split_ids"):
         del legacy[k]
     for k in ("core", "confirmation", "split_of", "footprint", "trim"):
         del legacy["current"][k]
@@ -621,6 +625,7 @@ def test_a_resumed_tracker_goes_on_as_the_one_it_was_saved_from():
     assert old.current.trim is None
     assert old.min_updates == TargetTracker().min_updates and old._frame == 0
     assert old.partial_inside == TargetTracker().partial_inside
+    assert old.cross_kind_gap_m == TargetTracker().cross_kind_gap_m == 0.0
 
     for k in (tr, back):  # the ghost, seen once two frames ago, is forgotten by both
         k.update([], OVER)
@@ -685,3 +690,45 @@ def test_the_journal_writes_the_growing_columns_once():
     assert len(json.dumps(records[3])) < len(json.dumps(whole[3])) / 5
     with pytest.raises(RevisitError, match="damaged"):
         planner_states(records[1:])                                 # the first record is lost
+
+
+@pytest.mark.parametrize("kind, joined", [("added", False), ("removed", True), ("mixed", True)])
+def test_a_removal_and_a_new_building_beside_it_stay_two_areas(kind, joined):
+    """A demolished building (x 0..10, 'removed') and a cluster 0.5 m east of it: of the same
+    kind (or 'mixed') it is a partial view of the same area (within ``gap_m``, the union
+    branch), an 'added' one next to a 'removed' area is a new building on the next lot:
+    a second area, unless their volumes overlap."""
+    tr = TargetTracker(phi=0.3, min_updates=1)
+    tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 12]), "removed")], OVER)
+    east = ChangeCluster(box_points([10.5, 0, 0], [20, 10, 40], seed=4), kind)
+    t = tr.update([east], OVER)
+    if joined:
+        assert t.points[:, 0].max() > 19 and "union" in t.history[-1] and not tr.queue
+    else:
+        assert t.points[:, 0].max() < 10.5 and [q.kind for q in tr.queue] == ["added"]
+        # overlapping volumes still join whatever the kinds (a building rebuilt on its lot)
+        over = ChangeCluster(box_points([8, 0, 0], [18, 10, 30], seed=5), "added")
+        t = tr.update([over], OVER)
+        assert t.points[:, 0].max() > 17 and "union" in t.history[-1]
+    with pytest.raises(ValueError, match="cross_kind_gap_m"):
+        TargetTracker(gap_m=2.0, cross_kind_gap_m=3.0)
+
+
+def test_the_cross_kind_gap_comes_from_the_config(tmp_path):
+    """``perception.cross_kind_gap_m`` reaches the flight's tracker; 2.0 gives the old
+    association (the demolition and the building beside it are one area)."""
+    from mission.config import ConfigError, load_config
+
+    f = tmp_path / "c.yaml"
+    f.write_text("perception:\n  cross_kind_gap_m: 2.0\n")
+    cfg = load_config(f)
+    tr = TargetTracker.from_config(0.3, cfg.perception)
+    assert tr.cross_kind_gap_m == 2.0 and tr.union_excavations is True
+    tr.min_updates = 1
+    tr.update([ChangeCluster(box_points([0, 0, 0], [10, 10, 12]), "removed")], OVER)
+    t = tr.update([ChangeCluster(box_points([10.5, 0, 0], [20, 10, 40], seed=4), "added")], OVER)
+    assert t.kind == "mixed" and not tr.queue
+    assert TargetTracker.from_config(0.3, load_config(None).perception).cross_kind_gap_m == 0.0
+    f.write_text("perception:\n  cross_kind_gap_m: 5\n")
+    with pytest.raises(ConfigError, match="cross_kind_gap_m"):
+        load_config(f)
