@@ -64,11 +64,14 @@ def scene_synth(
     seed: int = typer.Option(0, "--seed", help="random seed"),
     relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
     base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
+    kinds: str = typer.Option("", "--kinds", help="comma-separated change kinds to cycle through (default: added, "
+                              "removed, raised, extended, excavated; also: rebuilt)"),
 ) -> None:
     """Generate a synthetic textured, labelled city (T1, T2, ground-truth hulls)."""
     from mission.world.synth import synth_bundle
 
-    _run(synth_bundle, out, size=size, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
+    _run(synth_bundle, out, size=size, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z,
+         kinds=tuple(k.strip() for k in kinds.split(",") if k.strip()) or None)
 
 
 @scene_app.command("from-footprints")

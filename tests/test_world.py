@@ -327,3 +327,47 @@ def test_t1_geometry_is_a_noisy_reconstruction(city):
     d = scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy()
     rms = float(np.sqrt((d ** 2).mean()))
     assert 0.15 < rms < 0.6, rms
+
+
+def test_a_rebuilt_building_stands_on_a_shifted_footprint_and_its_hull_holds_both(tmp_path):
+    """``kinds=('rebuilt',)``: the T2 building keeps its id, overlaps part of its old
+    footprint and stands partly beside it, clear of every other building; the change is
+    'modified' and its ground-truth hull holds both the old and the new volume."""
+    import shapely.geometry as sg
+    import trimesh
+    import yaml
+
+    from mission.world.synth import make_layout, plan_changes, synth_bundle
+    from planning.scene import SceneError
+
+    rng = np.random.default_rng(15)
+    lay = make_layout(300.0, rng)
+    t1 = {b.id: b.footprint.copy() for b in lay.buildings}
+    t2, changes = plan_changes(lay, 3, rng, ("rebuilt",))
+    assert [c.what for c in changes] == ["rebuilt"] * 3 and {c.kind for c in changes} == {"modified"}
+    by2 = {b.id: b for b in t2}
+    for c in changes:
+        old, new = sg.Polygon(t1[c.building]), sg.Polygon(by2[c.building].footprint)
+        assert 0.3 * new.area < old.intersection(new).area < new.area - 20.0  # overlaps, and stands partly beside
+        assert all(not new.intersects(sg.Polygon(b.footprint)) for b in t2 if b.id != c.building)
+
+    root = synth_bundle(tmp_path / "r", size=170.0, n_changes=2, seed=1, texture_px=64, quiet=True,
+                        kinds=("rebuilt", "added"))
+    entries = yaml.safe_load((root / "scene.yaml").read_text())["changes"]
+    assert [e["what"] for e in entries] == ["rebuilt", "added"]
+    hull = trimesh.load(root / entries[0]["hull"])
+    assert hull.is_watertight and hull.volume > 300.0
+    rng = np.random.default_rng(1)  # the same draws as synth_bundle's
+    lay = make_layout(170.0, rng)
+    old = {b.id: b.footprint.copy() for b in lay.buildings}
+    t2, ch = plan_changes(lay, 2, rng, ("rebuilt", "added"))
+    new = next(b.footprint for b in t2 if b.id == ch[0].building)
+    for fp in (old[ch[0].building], new):  # every corner of both footprints, drawn 0.5 m in, 1.5 m up
+        c = fp.mean(0)
+        pts = fp + 0.5 * (c - fp) / np.linalg.norm(c - fp, axis=1, keepdims=True)
+        z = np.full((len(pts), 1), hull.bounds[0, 2] + 1.5)
+        p = np.hstack([pts, z])  # inside the convex hull: behind every face's plane
+        n, v0 = hull.face_normals, hull.triangles[:, 0]
+        assert (np.einsum("fk,pk->pf", n, p) - np.einsum("fk,fk->f", n, v0) <= 1e-6).all()
+    with pytest.raises(SceneError, match="--kinds: unknown change kind.*rebuilt"):
+        synth_bundle(tmp_path / "x", size=100.0, kinds=("razed",))

@@ -38,6 +38,10 @@ GRID_M = 3.0  # terrain grid spacing
 PATCH_CELLS = 16  # terrain UV patches of 48 m with their own offset / rotation
 T1_SUN = (150.0, 42.0)  # azimuth, elevation of the T1 capture (baked into T1)
 CHANGE_CYCLE = ("added", "removed", "raised", "extended", "excavated")
+CHANGE_KINDS = CHANGE_CYCLE + ("rebuilt",)
+"""``rebuilt`` (opt-in, ``kinds``): a building torn down and a new one put up on a shifted
+footprint that overlaps part of the old one ('modified': the ground truth is the union of
+both volumes)"""
 
 
 # ------------------------------------------------------------------ parts
@@ -397,7 +401,7 @@ def _clear_of(trees: list[tuple[float, float, float, float]], footprints: list[n
 class Change:
     id: str
     kind: str  # added | removed | modified
-    what: str  # added | removed | raised | extended | excavated
+    what: str  # added | removed | raised | extended | excavated | rebuilt
     building: int | None
     hull: tuple[np.ndarray, np.ndarray] | None = None
     pit: np.ndarray | None = None  # an excavation's x0 y0 x1 y1
@@ -439,9 +443,48 @@ def _annex_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray
     return None
 
 
-def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple[list[Building], list[Change]]:
-    """Choose the ground-truth changes; returns the T2 building list and the changes
-    (hulls are filled in once geometry exists)."""
+def _rebuilt_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray | None:
+    """The footprint of the building put up in place of ``b``: its bounding rectangle,
+    70-90 % as long, shifted along its long side by 35-50 % of that side, so that it overlaps
+    part of the old footprint and stands partly beside it (both directions, then the short
+    side, are tried); None where every candidate would touch another building, a road, the
+    river or the site border."""
+    import shapely.geometry as sg
+
+    r = np.random.default_rng([b.id, 7])
+    x0, y0 = b.footprint.min(0)
+    x1, y1 = b.footprint.max(0)
+    h = lay.size / 2
+    blockers = [sg.Polygon(o.footprint) for o in others if o.id != b.id]
+    blockers += [sg.box(-h, c - w / 2 - 2, h, c + w / 2 + 2) for c, w in lay.roads_x]
+    blockers += [sg.box(c - w / 2 - 2, -h, c + w / 2 + 2, h) for c, w in lay.roads_y]
+    if lay.river is not None:
+        xs = np.linspace(-h, h, 80)
+        ry = lay.river_y(xs)
+        wr = lay.river[3] + 8
+        blockers.append(sg.Polygon(np.concatenate([np.stack([xs, ry - wr], 1), np.stack([xs, ry + wr], 1)[::-1]])))
+    site = sg.box(-h + 2, -h + 2, h - 2, h - 2)
+    shrink, frac = float(r.uniform(0.7, 0.9)), float(r.uniform(0.35, 0.5))
+    axes = [0, 1] if (x1 - x0) >= (y1 - y0) else [1, 0]
+    for ax in axes:
+        lo, hi = np.array([x0, y0]), np.array([x1, y1])
+        L = hi[ax] - lo[ax]
+        for sign in (1.0, -1.0) if r.random() < 0.5 else (-1.0, 1.0):
+            a, c = lo.copy(), hi.copy()
+            c[ax] = a[ax] + shrink * L
+            shift = sign * frac * L + (0.0 if sign > 0 else (1 - shrink) * L)
+            a[ax] += shift
+            c[ax] += shift
+            poly = sg.box(a[0], a[1], c[0], c[1])
+            if site.contains(poly.buffer(1.5)) and not any(poly.buffer(1.5).intersects(o) for o in blockers):
+                return _rect(a[0], a[1], c[0], c[1])
+    return None
+
+
+def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator,
+                 kinds: tuple[str, ...] = CHANGE_CYCLE) -> tuple[list[Building], list[Change]]:
+    """Choose the ground-truth changes, cycling through ``kinds`` (of ``CHANGE_KINDS``);
+    returns the T2 building list and the changes (hulls are filled in once geometry exists)."""
     t2 = [replace(b) for b in lay.buildings]
     changes: list[Change] = []
     used: set[int] = set()
@@ -462,7 +505,7 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
         return None
 
     for i in range(n_changes):
-        what = CHANGE_CYCLE[i % len(CHANGE_CYCLE)]
+        what = kinds[i % len(kinds)]
         cid = f"c{i + 1:02d}"
         if what in ("added", "excavated"):
             if not free_lots:
@@ -493,6 +536,15 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator) -> tuple
                     lay.trees = [t for t in lay.trees if not (x0 - 3 < t[0] < x1 + 3 and y0 - 3 < t[1] < y1 + 3)]
                     changes.append(Change(cid, "removed", "excavated", None, pit=lay.pits[-1]))
                     continue
+        if what == "rebuilt":
+            b = pick(lambda b: b.annex is None and _rebuilt_for(b, t2 + gone, lay) is not None)
+            if b is not None:
+                b.footprint = _rebuilt_for(b, t2 + gone, lay)
+                b.storeys = max(2, b.storeys + int(rng.choice([-1, 1])) * int(rng.integers(2, 6)))
+                b.roof, b.roof_material = "flat", "roof_flat"
+                changes.append(Change(cid, "modified", "rebuilt", b.id))
+                continue
+            what = "removed"
         if what == "raised":
             b = pick(lambda b: b.roof == "flat" and b.storeys < 25)
             if b is not None:
@@ -1026,8 +1078,8 @@ def build_world(lay: Layout, t2_buildings: list[Building], changes: list[Change]
     t1_b = lay.buildings
 
     # T2's new buildings stand where T1 may have had trees (a park, a green lot): cleared
-    t1_ids = {b.id for b in t1_b}
-    added = [b.footprint for b in t2_buildings if b.id not in t1_ids]
+    t1_fp = {b.id: b.footprint for b in t1_b}
+    added = [b.footprint for b in t2_buildings if b.id not in t1_fp or not np.array_equal(b.footprint, t1_fp[b.id])]
 
     def common(terrain, detailed, buildings, veh_seed, growth, cleared=()):
         parts = terrain_parts(lay, terrain, np.random.default_rng([seed, 11]), t2=detailed)
@@ -1119,11 +1171,13 @@ def _check_ground(relief_m: float, base_z: float) -> None:
 
 
 def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int = 0, *, texture_px: int = 1024,
-                 name: str | None = None, quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
+                 name: str | None = None, quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0,
+                 kinds: tuple[str, ...] | None = None) -> Path:
     """Generate a synthetic city of ``size`` x ``size`` m with ``n_changes`` ground-truth
     changes into the scene bundle folder ``out``; returns ``out``. ``relief_m``: the site
     stands on a hillside rising that much (no river then); ``base_z``: the ground's height
-    above the origin on its low side."""
+    above the origin on its low side; ``kinds``: the changes to cycle through (of
+    ``CHANGE_KINDS``; default ``CHANGE_CYCLE``)."""
     from planning.scene import SceneError
 
     if not (60.0 <= size <= 3000.0):
@@ -1133,10 +1187,14 @@ def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int =
     if texture_px < 64 or texture_px & (texture_px - 1):
         raise SceneError(f"texture_px must be a power of two >= 64, got {texture_px}")
     _check_ground(relief_m, base_z)
+    kinds = tuple(kinds) if kinds else CHANGE_CYCLE
+    bad = [k for k in kinds if k not in CHANGE_KINDS]
+    if bad:
+        raise SceneError(f"--kinds: unknown change kind(s) {', '.join(bad)}; expected some of {', '.join(CHANGE_KINDS)}")
     rng = np.random.default_rng(seed)
     lay = make_layout(size, rng, river=relief_m <= 0)
     lay.relief_m, lay.base_z = float(relief_m), float(base_z)
-    t2_buildings, changes = plan_changes(lay, n_changes, rng)
+    t2_buildings, changes = plan_changes(lay, n_changes, rng, kinds)
     return build_world(lay, t2_buildings, changes, Path(out), name or f"synth-{int(size)}m-s{seed}", seed, texture_px,
                        None if quiet else _progress())
 
