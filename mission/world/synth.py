@@ -407,6 +407,25 @@ class Change:
     pit: np.ndarray | None = None  # an excavation's x0 y0 x1 y1
 
 
+def _blockers(b: Building, others: list[Building], lay: "Layout"):
+    """What new construction for building ``b`` must stay clear of: the footprints of the
+    other buildings, the roads (2 m wider), the river (8 m wider); and the site, 2 m in
+    from its border (shapely geometries)."""
+    import shapely.geometry as sg
+
+    h = lay.size / 2
+    blockers = [sg.Polygon(o.footprint) for o in others if o.id != b.id]
+    blockers += [sg.box(-h, c - w / 2 - 2, h, c + w / 2 + 2) for c, w in lay.roads_x]
+    blockers += [sg.box(c - w / 2 - 2, -h, c + w / 2 + 2, h) for c, w in lay.roads_y]
+    if lay.river is not None:
+        xs = np.linspace(-h, h, 80)
+        ry = lay.river_y(xs)
+        wr = lay.river[3] + 8
+        blockers.append(sg.Polygon(np.concatenate([np.stack([xs, ry - wr], 1), np.stack([xs, ry + wr], 1)[::-1]])))
+    site = sg.box(-h + 2, -h + 2, h - 2, h - 2)
+    return blockers, site
+
+
 def _annex_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray | None:
     """A rectangular extension (6-14 m deep) on one of the building's walls (longest
     first), or None where every candidate would touch another building, a road, the
@@ -418,16 +437,7 @@ def _annex_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarray
     if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) < 0:
         fp = fp[::-1]
     edges = sorted([(fp[i], fp[(i + 1) % len(fp)]) for i in range(len(fp))], key=lambda e: -float(np.linalg.norm(e[1] - e[0])))
-    h = lay.size / 2
-    blockers = [sg.Polygon(o.footprint) for o in others if o.id != b.id]
-    blockers += [sg.box(-h, c - w / 2 - 2, h, c + w / 2 + 2) for c, w in lay.roads_x]
-    blockers += [sg.box(c - w / 2 - 2, -h, c + w / 2 + 2, h) for c, w in lay.roads_y]
-    if lay.river is not None:
-        xs = np.linspace(-h, h, 80)
-        ry = lay.river_y(xs)
-        wr = lay.river[3] + 8
-        blockers.append(sg.Polygon(np.concatenate([np.stack([xs, ry - wr], 1), np.stack([xs, ry + wr], 1)[::-1]])))
-    site = sg.box(-h + 2, -h + 2, h - 2, h - 2)
+    blockers, site = _blockers(b, others, lay)
     base_ext = float(np.random.default_rng(b.id).uniform(10, 14))
     for a, c in edges[:4]:
         L = float(np.linalg.norm(c - a))
@@ -454,16 +464,7 @@ def _rebuilt_for(b: Building, others: list[Building], lay: "Layout") -> np.ndarr
     r = np.random.default_rng([b.id, 7])
     x0, y0 = b.footprint.min(0)
     x1, y1 = b.footprint.max(0)
-    h = lay.size / 2
-    blockers = [sg.Polygon(o.footprint) for o in others if o.id != b.id]
-    blockers += [sg.box(-h, c - w / 2 - 2, h, c + w / 2 + 2) for c, w in lay.roads_x]
-    blockers += [sg.box(c - w / 2 - 2, -h, c + w / 2 + 2, h) for c, w in lay.roads_y]
-    if lay.river is not None:
-        xs = np.linspace(-h, h, 80)
-        ry = lay.river_y(xs)
-        wr = lay.river[3] + 8
-        blockers.append(sg.Polygon(np.concatenate([np.stack([xs, ry - wr], 1), np.stack([xs, ry + wr], 1)[::-1]])))
-    site = sg.box(-h + 2, -h + 2, h - 2, h - 2)
+    blockers, site = _blockers(b, others, lay)
     shrink, frac = float(r.uniform(0.7, 0.9)), float(r.uniform(0.35, 0.5))
     axes = [0, 1] if (x1 - x0) >= (y1 - y0) else [1, 0]
     for ax in axes:
