@@ -56,6 +56,14 @@ def plan(
     _run(run_plan, scene_dir, config, out)
 
 
+KINDS_OPTION = typer.Option("", "--kinds", help="comma-separated change kinds to cycle through (default: added, "
+                            "removed, raised, extended, excavated; also: rebuilt)")
+
+
+def _kinds(text: str) -> tuple[str, ...] | None:
+    return tuple(k.strip() for k in text.split(",") if k.strip()) or None
+
+
 @scene_app.command("synth")
 def scene_synth(
     out: Path = typer.Option(..., "--out", "-o", help="bundle folder to write"),
@@ -64,14 +72,13 @@ def scene_synth(
     seed: int = typer.Option(0, "--seed", help="random seed"),
     relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
     base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
-    kinds: str = typer.Option("", "--kinds", help="comma-separated change kinds to cycle through (default: added, "
-                              "removed, raised, extended, excavated; also: rebuilt)"),
+    kinds: str = KINDS_OPTION,
 ) -> None:
     """Generate a synthetic textured, labelled city (T1, T2, ground-truth hulls)."""
     from mission.world.synth import synth_bundle
 
     _run(synth_bundle, out, size=size, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z,
-         kinds=tuple(k.strip() for k in kinds.split(",") if k.strip()) or None)
+         kinds=_kinds(kinds))
 
 
 @scene_app.command("from-footprints")
@@ -82,11 +89,13 @@ def scene_from_footprints(
     seed: int = typer.Option(0, "--seed", help="random seed"),
     relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
     base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
+    kinds: str = KINDS_OPTION,
 ) -> None:
     """Build a scene bundle from real building footprints."""
     from mission.world.synth import footprints_bundle
 
-    _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
+    _run(footprints_bundle, footprints, out, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z,
+         kinds=_kinds(kinds))
 
 
 @scene_app.command("blocks")
@@ -97,11 +106,13 @@ def scene_blocks(
     seed: int = typer.Option(0, "--seed", help="random seed"),
     relief: float = typer.Option(0.0, "--relief", help="the site stands on a hillside rising this much (m; 0: flat)"),
     base_z: float = typer.Option(0.0, "--base-z", help="height of the ground's low side above the origin (m)"),
+    kinds: str = KINDS_OPTION,
 ) -> None:
     """A city centre of perimeter blocks: neighbours share walls (footprints kept beside it)."""
     from mission.world.synth import blocks_bundle
 
-    _run(blocks_bundle, out, n_blocks=blocks, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z)
+    _run(blocks_bundle, out, n_blocks=blocks, n_changes=changes, seed=seed, relief_m=relief, base_z=base_z,
+         kinds=_kinds(kinds))
 
 
 @app.command()

@@ -371,3 +371,7 @@ def test_a_rebuilt_building_stands_on_a_shifted_footprint_and_its_hull_holds_bot
         assert (np.einsum("fk,pk->pf", n, p) - np.einsum("fk,fk->f", n, v0) <= 1e-6).all()
     with pytest.raises(SceneError, match="--kinds: unknown change kind.*rebuilt"):
         synth_bundle(tmp_path / "x", size=100.0, kinds=("razed",))
+    from mission.world.synth import blocks_bundle
+
+    with pytest.raises(SceneError, match="--kinds: unknown change kind"):
+        blocks_bundle(tmp_path / "y", kinds=("added", "razed"))

@@ -1188,10 +1188,7 @@ def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int =
     if texture_px < 64 or texture_px & (texture_px - 1):
         raise SceneError(f"texture_px must be a power of two >= 64, got {texture_px}")
     _check_ground(relief_m, base_z)
-    kinds = tuple(kinds) if kinds else CHANGE_CYCLE
-    bad = [k for k in kinds if k not in CHANGE_KINDS]
-    if bad:
-        raise SceneError(f"--kinds: unknown change kind(s) {', '.join(bad)}; expected some of {', '.join(CHANGE_KINDS)}")
+    kinds = _check_kinds(kinds)
     rng = np.random.default_rng(seed)
     lay = make_layout(size, rng, river=relief_m <= 0)
     lay.relief_m, lay.base_z = float(relief_m), float(base_z)
@@ -1200,24 +1197,38 @@ def synth_bundle(out: Path, size: float = 600.0, n_changes: int = 6, seed: int =
                        None if quiet else _progress())
 
 
+def _check_kinds(kinds: tuple[str, ...] | None) -> tuple[str, ...]:
+    """``kinds`` (default ``CHANGE_CYCLE``), each one of ``CHANGE_KINDS``, or a SceneError naming them."""
+    from planning.scene import SceneError
+
+    kinds = tuple(kinds) if kinds else CHANGE_CYCLE
+    bad = [k for k in kinds if k not in CHANGE_KINDS]
+    if bad:
+        raise SceneError(f"--kinds: unknown change kind(s) {', '.join(bad)}; expected some of {', '.join(CHANGE_KINDS)}")
+    return kinds
+
+
 def footprints_bundle(footprints: Path, out: Path, n_changes: int = 6, seed: int = 0, *, texture_px: int = 1024,
-                      quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
+                      quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0,
+                      kinds: tuple[str, ...] | None = None) -> Path:
     """A scene bundle around real building footprints (GeoJSON, or GPKG with pyogrio):
     buildings from the footprints (height from ``height`` / ``building:levels`` where
     given), open ground paved with trees and parked cars, changes as for ``synth_bundle``."""
     from mission.world.footprints import layout_from_footprints
 
     _check_ground(relief_m, base_z)
+    kinds = _check_kinds(kinds)
     rng = np.random.default_rng(seed)
     lay, origin = layout_from_footprints(Path(footprints), rng)
     lay.relief_m, lay.base_z = float(relief_m), float(base_z)
-    t2_buildings, changes = plan_changes(lay, n_changes, rng)
+    t2_buildings, changes = plan_changes(lay, n_changes, rng, kinds)
     return build_world(lay, t2_buildings, changes, Path(out), Path(footprints).stem, seed, texture_px,
                        None if quiet else _progress(), origin=origin)
 
 
 def blocks_bundle(out: Path, n_blocks: int = 3, n_changes: int = 5, seed: int = 0, *, texture_px: int = 1024,
-                  quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0) -> Path:
+                  quiet: bool = False, relief_m: float = 0.0, base_z: float = 0.0,
+                  kinds: tuple[str, ...] | None = None) -> Path:
     """A scene bundle of perimeter blocks whose buildings share walls
     (``footprints.perimeter_blocks``), built as ``footprints_bundle`` builds one from real
     footprints; the footprints are kept beside it as ``footprints.geojson``."""
@@ -1232,7 +1243,7 @@ def blocks_bundle(out: Path, n_blocks: int = 3, n_changes: int = 5, seed: int = 
         src = Path(tmp) / f"blocks-{n_blocks}x{n_blocks}.geojson"
         src.write_text(json.dumps(fc))
         root = footprints_bundle(src, out, n_changes, seed, texture_px=texture_px, quiet=quiet, relief_m=relief_m,
-                                 base_z=base_z)
+                                 base_z=base_z, kinds=kinds)
         (Path(root) / "footprints.geojson").write_text(src.read_text())
     return root
 
