@@ -538,9 +538,10 @@ def plan_changes(lay: Layout, n_changes: int, rng: np.random.Generator,
                     changes.append(Change(cid, "removed", "excavated", None, pit=lay.pits[-1]))
                     continue
         if what == "rebuilt":
-            b = pick(lambda b: b.annex is None and _rebuilt_for(b, t2 + gone, lay) is not None)
+            new_fp: dict[int, np.ndarray | None] = {}  # each candidate's footprint, drawn once
+            b = pick(lambda b: b.annex is None and new_fp.setdefault(b.id, _rebuilt_for(b, t2 + gone, lay)) is not None)
             if b is not None:
-                b.footprint = _rebuilt_for(b, t2 + gone, lay)
+                b.footprint = new_fp[b.id]
                 b.storeys = max(2, b.storeys + int(rng.choice([-1, 1])) * int(rng.integers(2, 6)))
                 b.roof, b.roof_material = "flat", "roof_flat"
                 changes.append(Change(cid, "modified", "rebuilt", b.id))
