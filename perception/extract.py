@@ -293,6 +293,10 @@ def face_points(tri: np.ndarray, spacing_m: float = 1.0) -> tuple[np.ndarray, np
 ROOF_CUT_M = 1.5
 """A new roof's extent from the masks loses its points within this of a T1 building the
 change does not involve (``BuildingObjects.over_others``; step 7)."""
+ABUT_M = 1.5
+"""How near a building's surface triangulated new structure stands when it is built against
+that building (``BuildingObjects.touching``): the demo's annex points lie 0.4-1.2 m from
+their own building's wall and 1.7-1.9 m from the neighbour across a 1.4 m gap"""
 
 
 class BuildingObjects:
@@ -352,14 +356,17 @@ class BuildingObjects:
 
     def touching(self, cluster: np.ndarray, contact_m: float = 2.0, min_fraction: float = 0.02,
                  new_structure: np.ndarray | None = None, min_coverage: float = 0.3,
-                 roof_extent: np.ndarray | None = None) -> list[int]:
+                 roof_extent: np.ndarray | None = None, abut_m: float = ABUT_M) -> list[int]:
         """Groups that at least ``min_fraction`` of the cluster's points (and 5) touch, and
         that the change involves as a whole: either new structure (``new_structure``,
         triangulated T2 points above T1: an extension or a raise) touches it with 5
         points; or it is the one building that the most (and 5) points of the new roof
         (``roof_extent``: its extent from the masks where no T1 roof is, with the
         triangulated points) touch, as an extension's roof touches the wall it stands
-        against; or the cluster's points at roof height cover at least ``min_coverage``
+        against -- of the buildings the triangulated new structure abuts (within
+        ``abut_m``), where it abuts any, and none where it stands between two buildings
+        near neither: the masks' extent spills over a street gap, the triangulated points
+        do not; or the cluster's points at roof height cover at least ``min_coverage``
         of the object's roof (its points within 1.5 m of its top, within ``contact_m``):
         a removed or raised building's old roof is inside every view's mask, while a mask
         that spills from a change onto a neighbour's facade touches the neighbour without
@@ -381,8 +388,24 @@ class BuildingObjects:
             # T1 roof, the most lie next to that building's wall; a neighbour across a gap
             # gets fewer (demo scene: an annex 1.4 m from the next building)
             both = {a: roof.get(a, 0) + new.get(a, 0) for a in roof.keys() | new.keys()}
-            best = max(both, key=both.get)
-            if both[best] >= 5 and list(both.values()).count(both[best]) == 1:
+            # the triangulated points outrank the masks' extent: a view half past the site's
+            # edge saw an annex's far edge, its mask spilled over the 1.4 m gap onto the
+            # neighbour's wall (18 roof points there, 3 at the annex's own building) while its
+            # triangulated points stood only against the annex's building (4, within 0.4-1.2
+            # m; the neighbour's nearest 1.7 m away), and the neighbour was completed into the
+            # extension (demo, simulation seed 2: IoU 0.30, docs/perception.md)
+            abut = {a for a, c in self._contacts(new_structure, abut_m).items() if c >= 2}
+            lead = sorted(new.values(), reverse=True)
+            if abut:
+                both = {a: c for a, c in both.items() if a in abut}
+            elif len(lead) >= 2 and lead[0] < 2 * lead[1]:
+                # the triangulated points stand between two buildings, near neither (an
+                # infill, or an annex's edge across a gap): nothing to complete from the
+                # masks (the same flight, frame 99: 3 points by each, the mask's 5 by the
+                # neighbour)
+                both = {}
+            best = max(both, key=both.get) if both else None
+            if best is not None and both[best] >= 5 and list(both.values()).count(both[best]) == 1:
                 new_hit.add(best)
         for a, c in touch.items():
             if c < max(5, min_fraction * len(cluster)):

@@ -378,6 +378,36 @@ def test_an_extension_completes_its_building(merged):
         assert np.all(c.points.min(0) >= lo - 0.5) and np.all(c.points.max(0) <= hi + 0.5)
 
 
+def test_an_annex_seen_at_its_far_edge_completes_its_own_building_not_the_neighbour_across_the_gap():
+    # A (12 m) with a 10 m wide, 8 m high annex on its east wall; B (10 m) stands 1.4 m
+    # beyond the annex. A view that saw the annex's far edge: its mask's roof extent spills
+    # to B's wall, while the few triangulated roof points stand against A's wall
+    t1 = _split_roof(box_mesh([(0.0, 0.0, 20.0, 20.0, 12.0), (26.4, 0.0, 10.0, 20.0, 10.0),
+                               (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)]))
+    buildings = BuildingObjects(t1)
+    a = int(buildings.group[np.argmin(np.linalg.norm(buildings.points - [0.0, 0.0, 12.0], axis=1))])
+    b = int(buildings.group[np.argmin(np.linalg.norm(buildings.points - [26.4, 0.0, 10.0], axis=1))])
+    assert a != b
+    annex = np.random.default_rng(0).uniform([10.2, -10, 0.5], [20, 10, 8], (400, 3))
+    spilled = _roof_grid(19.0, 20.8, -9, 9, 8.0, step=0.6)  # 1.2-0.6 m short of B's wall
+    near_a = _roof_grid(11.0, 11.6, -1, 1, 8.0, step=0.6)
+    roof = np.concatenate([spilled, near_a])
+    against_a = _roof_grid(10.6, 11.2, -2, 2, 8.0, step=0.6)  # 0.6-1.2 m from A's wall
+    assert len(spilled) > 3 * len(near_a)
+    got = buildings.touching(annex, new_structure=against_a, roof_extent=roof)
+    assert a in got and b not in got
+    # without triangulated points against a wall, the masks' extent decides as before
+    mid = _roof_grid(14.0, 16.0, -2, 2, 8.0)
+    assert b in buildings.touching(annex, new_structure=mid, roof_extent=roof)
+    # and the rule reads the distance: within 0.5 m of a wall none of those points abut it
+    assert b in buildings.touching(annex, new_structure=against_a, roof_extent=roof, abut_m=0.5)
+    # triangulated points between the two, 1.6-1.9 m from each wall: neither is completed
+    between = np.concatenate([_roof_grid(11.7, 11.7, -0.3, 0.3, 8.0, step=0.3),  # three by each
+                              _roof_grid(19.6, 19.6, -0.3, 0.3, 8.0, step=0.3)])
+    got = buildings.touching(annex, new_structure=between, roof_extent=roof)
+    assert a not in got and b not in got
+
+
 def test_a_roof_seen_from_one_side_does_not_spill_in_front_of_its_facade():
     """All views on the building's west side: the west facade's mask pixels back-project
     onto the roof plane in a strip in front of it, masked in every one of them. The foot
