@@ -65,7 +65,9 @@ async def test_console_pause_holds_the_emulator_during_a_real_flight(tmp_path: P
         try:
             async with console_page(server) as (page, errors):
                 # live telemetry from the real controller reaches the page; one view captured
-                await page.wait_for_selector("#st-state:text-is('flying')", timeout=30000)
+                # (planning, connection, upload and take-off come first: 90 s, as a CI run with
+                # replays beside it on the 2 cores once needed more than 30)
+                await page.wait_for_selector("#st-state:text-is('flying')", timeout=90000)
                 await when(lambda: count_kind(out, "view") >= 1 or flight.done(), 30)
                 assert not flight.done(), "the flight ended before the operator paused it"
                 assert await page.locator("#bus-state").inner_text() == "bus connected"
