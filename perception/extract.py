@@ -390,8 +390,8 @@ class BuildingObjects:
             both = {a: roof.get(a, 0) + new.get(a, 0) for a in roof.keys() | new.keys()}
             # the triangulated points outrank the masks' extent: a view half past the site's
             # edge saw an annex's far edge, its mask spilled over the 1.4 m gap onto the
-            # neighbour's wall (18 roof points there, 3 at the annex's own building) while its
-            # triangulated points stood only against the annex's building (4, within 0.4-1.2
+            # neighbour's wall (18-19 roof points there, 3 at the annex's own building) while its
+            # triangulated points stood only against the annex's building (4, all within 1.5
             # m; the neighbour's nearest 1.7 m away), and the neighbour was completed into the
             # extension (demo, simulation seed 2: IoU 0.30, docs/perception.md)
             abut = {a for a, c in self._contacts(new_structure, abut_m).items() if c >= 2}
