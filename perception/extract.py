@@ -295,8 +295,9 @@ ROOF_CUT_M = 1.5
 change does not involve (``BuildingObjects.over_others``; step 7)."""
 ABUT_M = 1.5
 """How near a building's surface triangulated new structure stands when it is built against
-that building (``BuildingObjects.touching``): the demo's annex points lie 0.4-1.2 m from
-their own building's wall and 1.7-1.9 m from the neighbour across a 1.4 m gap"""
+that building (``BuildingObjects.touching``): on a demo flight the nearest triangulated point
+of each annex cluster lay 0.4-1.3 m from its own building's wall, and the annex's points
+nearest the neighbour across the 1.4 m gap 1.7-1.9 m from it"""
 
 
 class BuildingObjects:
@@ -395,10 +396,10 @@ class BuildingObjects:
             # m; the neighbour's nearest 1.7 m away), and the neighbour was completed into the
             # extension (demo, simulation seed 2: IoU 0.30, docs/perception.md)
             abut = {a for a, c in self._contacts(new_structure, abut_m).items() if c >= 2}
-            lead = sorted(new.values(), reverse=True)
+            lead = sorted(new.values(), reverse=True)[:2]
             if abut:
                 both = {a: c for a, c in both.items() if a in abut}
-            elif len(lead) >= 2 and lead[0] < 2 * lead[1]:
+            elif len(lead) == 2 and lead[0] < 2 * lead[1]:
                 # the triangulated points stand between two buildings, near neither (an
                 # infill, or an annex's edge across a gap): nothing to complete from the
                 # masks (the same flight, frame 99: 3 points by each, the mask's 5 by the
