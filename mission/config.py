@@ -106,6 +106,8 @@ class PerceptionConfig(StrictModel):
                               "its roof extent is added are not part of its hull")
     union_excavations: bool = Field(True, description="an excavation (ground dug out, nothing above it) grows by the "
                                     "union of its clusters whatever their IoU, an explored one too (not in the paper)")
+    guard_completion: bool = Field(True, description="a change area grown by a cluster with less evidence does not "
+                                   "take in a T1 building that cluster alone completed (only the cluster's own points)")
     cross_kind_gap_m: float = Field(0.0, ge=0, le=2.0, description="an 'added' cluster and a 'removed' area (or the "
                                     "reverse) are one change area only when their hulls overlap or their points come "
                                     "within this (same kinds: 2 m); a demolition and a new building on the next lot "
@@ -182,6 +184,9 @@ class PerceptionConfig(StrictModel):
                                      "least this share of its judged evidence points is confirmed")
     partner_history: int = Field(48, ge=1, description="captures searched (newest first) for the pair partners of "
                                  "the geometric cue; the latest recent_views of them also feed the extraction")
+    uncovered_partner: bool = Field(True, description="a third pair partner, the earlier capture that sees most of "
+                                    "the T1 surface no partner's dense check voted on; it speaks only for those pixels")
+    uncovered_min_px: int = Field(200, ge=1, description="detection-scale pixels the uncovered partner must see")
     refute_after_views: int = Field(4, ge=0, description="mid-flight: once this many exploration stops have been "
                                     "spent on a change area, the captures so far vote on it (the flight "
                                     "confirmation's rule) and an area they refute is explored no further; 0 = off")

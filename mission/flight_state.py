@@ -38,7 +38,8 @@ def _target_to_dict(t, max_points: int = 1500) -> dict:
             "confirmation": None if t.confirmation is None else dict(t.confirmation),
             "split_of": None if t.split_of is None else int(t.split_of),
             "footprint": None if t.footprint is None else dict(t.footprint),
-            "trim": None if t.trim is None else dict(t.trim), "excavation": bool(t.excavation)}
+            "trim": None if t.trim is None else dict(t.trim), "excavation": bool(t.excavation),
+            "completed": sorted(int(a) for a in t.completed)}
 
 
 def tracker_to_dict(tracker) -> dict:
@@ -49,7 +50,7 @@ def tracker_to_dict(tracker) -> dict:
             "min_updates": tracker.min_updates, "tentative_frames": tracker.tentative_frames,
             "stronger": tracker.stronger, "refine_off_nadir_deg": tracker.refine_off_nadir_deg,
             "partial_inside": tracker.partial_inside, "cross_kind_gap_m": tracker.cross_kind_gap_m,
-            "next_id": int(tracker._next_id), "frame": int(tracker._frame),
+            "guard_completion": tracker.guard_completion, "next_id": int(tracker._next_id), "frame": int(tracker._frame),
             "seen": {str(k): int(v) for k, v in tracker._seen.items()},
             "split_ids": {str(k): [int(i) for i in v] for k, v in tracker._split_ids.items()},
             "last_position": np.asarray(tracker._last_position, float).tolist(),
@@ -70,7 +71,8 @@ def tracker_from_dict(d: dict):
                       np.asarray(r.get("seen_from", []), float).reshape(-1, 3),
                       core=np.asarray(r.get("core", []), float).reshape(-1, 3), confirmation=r.get("confirmation"),
                       split_of=r.get("split_of"), footprint=r.get("footprint"), trim=r.get("trim"),
-                      excavation=bool(r.get("excavation", False)))
+                      excavation=bool(r.get("excavation", False)),
+                      completed=frozenset(int(a) for a in r.get("completed", [])))
 
     defaults = TargetTracker()
     tr = TargetTracker(phi=d["phi"], gap_m=d["gap_m"], union_excavations=bool(d.get("union_excavations", True)),
@@ -79,7 +81,8 @@ def tracker_from_dict(d: dict):
                        stronger=float(d.get("stronger", defaults.stronger)),
                        refine_off_nadir_deg=float(d.get("refine_off_nadir_deg", defaults.refine_off_nadir_deg)),
                        partial_inside=float(d.get("partial_inside", defaults.partial_inside)),
-                       cross_kind_gap_m=float(d.get("cross_kind_gap_m", defaults.cross_kind_gap_m)))
+                       cross_kind_gap_m=float(d.get("cross_kind_gap_m", defaults.cross_kind_gap_m)),
+                       guard_completion=bool(d.get("guard_completion", False)))  # a log from before the guard
     tr._next_id = int(d["next_id"])
     tr._frame = int(d.get("frame", 0))
     tr._seen = {int(k): int(v) for k, v in d.get("seen", {}).items()}

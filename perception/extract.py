@@ -76,6 +76,11 @@ class ChangeCluster:
     the fill to the ground and the completion with T1 buildings (None: all ``points``);
     what the flight's confirmation (``perception.confirm``) tests"""
 
+    uncompleted: np.ndarray | None = None
+    """``(L, 3)`` ``points`` before the completion with T1 buildings (None: not completed);
+    what a tracked area takes in where it does not take the completion
+    (``track.TargetTracker`` ``guard_completion``)"""
+
     @property
     def evidence_points(self) -> np.ndarray:
         return self.points if self.core is None else self.core
@@ -1079,7 +1084,9 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
     t1_raised = int(((Qs == 0) & (above > params.range_threshold_m)).sum())
     t1_raised += int(((Qs == 2) & (above < -params.range_threshold_m)).sum())  # dug out
     t2_added = int((Qs == 1).sum())
+    uncompleted = None
     if completed:
+        uncompleted = full
         full = np.concatenate([full] + [buildings.points_of(g) for g in completed])
     vol = hull_volume(full)
     if vol < params.min_change_volume_m3:
@@ -1089,7 +1096,7 @@ def _change_cluster(Q: np.ndarray, Qs: np.ndarray, completed: list[int] | None, 
                 "points": int(len(Q)), "completed": completed,
                 # an excavation: ground dug out, no old structure above the ground, nothing new
                 "excavation": excavation}
-    return ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy())
+    return ChangeCluster(full, kind, vol, evidence, cameras, core=Q.copy(), uncompleted=uncompleted)
 
 
 def change_kind(t1_raised: int, t2_added: int) -> str:

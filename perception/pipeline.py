@@ -8,7 +8,8 @@
    the sequence that overlap it (``perception.geometry.two_view``: MAGSAC essential
    matrix, triangulation, scaled point-to-plane alignment onto T1 with a weak GNSS
    prior; this refines the reported pose), classify the points by ray-range comparison,
-   and check the capture densely against the partners through the T1 depth;
+   and check the capture densely against the partners through the T1 depth; with
+   ``uncovered_partner``, one more earlier capture checks the pixels none of them voted on;
 4. render T1 at the refined pose (cached per view), the appearance cue I_diff (T1 render
    vs capture), fusion -> ``diff_mask``;
 5. 3D change extraction over the latest ``recent_views`` views -> candidate clusters.
@@ -435,6 +436,81 @@ class ChangePerception:
                 break
         return out
 
+    def _pair(self, fr: _Frame, feats: Features, reported: Pose, timings: dict, stats: dict) -> TwoView | None:
+        """Two-view geometry of an earlier capture ``fr`` with this one (``geometry.two_view``);
+        None for a degenerate pair (logged in ``stats['pair_errors']``)."""
+        p = self.params
+        t0 = time.perf_counter()
+        pts_a, pts_b = self.matcher.match_points(fr.features, feats)
+        timings["matching"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            return two_view(pts_a, pts_b, self.K, fr.pose, reported,
+                            self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
+                            icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
+                            min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg,
+                            change_min_fit=p.change_min_fit if p.align_on_unchanged else None,
+                            change_one_sided=p.change_one_sided, change_fallback=p.change_fallback)
+        except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
+            stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
+            return None
+        finally:
+            timings["geometry"] += time.perf_counter() - t0
+
+    def _uncovered_partner(self, depth: np.ndarray, pose: Pose, votes: list[np.ndarray], dont: np.ndarray,
+                           taken: list[_Frame]) -> tuple[_Frame, np.ndarray] | None:
+        """The earlier capture that sees the most of this capture's *uncovered* T1 surface
+        -- pixels (``depth`` at ``pose``) none of the partners' dense checks (``votes``) voted
+        on -- with its own T1 render agreeing on the point's depth (not hidden in T1), and
+        the pixels it may speak for; None when fewer than ``uncovered_min_px`` such pixels.
+
+        Why. The partners are the newest captures overlapping this one, and the newest can
+        be the wrong side of a building: an annex in an L-shaped building's notch was seen
+        from the south, where the building's own arm hides the old ground, and the next
+        stop north was paired with two obliques not holding the annex instead of the nadir
+        that did (city-900 ``c04``, docs/perception.md). The partner only fills pixels no
+        partner compared, so what the newest pairs found is unchanged."""
+        p = self.params
+        uncovered = np.isfinite(depth) & ~dont
+        for v in votes:
+            uncovered &= ~np.isfinite(v)
+        if uncovered.sum() < p.uncovered_min_px:
+            return None
+        X = backproject(depth, self.K_s, pose)
+        step = 2
+        sub = np.zeros_like(uncovered)
+        sub[::step, ::step] = uncovered[::step, ::step]
+        ii = np.flatnonzero(sub.ravel())
+        P = X.reshape(-1, 3)[ii]
+        h, w = depth.shape
+        skip = {fr.view_id for fr in taken}
+        best, best_n, best_sel = None, 0, None
+        for fr in reversed(self.frames):
+            if fr.view_id in skip:
+                continue
+            base = np.linalg.norm(fr.pose.position - pose.position)
+            if not (p.min_baseline_m <= base <= p.max_baseline_m):
+                continue
+            if float(fr.pose.rotation[:, 2] @ pose.rotation[:, 2]) < np.cos(np.radians(p.partner_max_turn_deg)):
+                continue
+            u, v, z = project_points(P, self.K_s, fr.pose)
+            ok = (z > 0) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+            if ok.sum() * step * step <= best_n:
+                continue
+            ui = np.round(u[ok]).astype(int)
+            vi = np.round(v[ok]).astype(int)
+            zi = fr.record.depth[vi, ui]
+            seen = np.flatnonzero(ok)[np.abs(zi - z[ok]) < 1.0 + 0.01 * z[ok]]
+            if len(seen) * step * step > best_n:
+                best, best_n, best_sel = fr, len(seen) * step * step, seen
+        if best is None or best_n < p.uncovered_min_px:
+            return None
+        only = np.zeros(depth.size, bool)
+        only[ii[best_sel]] = True
+        k = np.ones((step + 1, step + 1), np.uint8)
+        only = (cv2.dilate(only.reshape(h, w).astype(np.uint8), k) > 0) & uncovered
+        return best, only
+
     def _judged(self, depth: np.ndarray, pose: Pose, partners: list[Pose], shape: tuple[int, int]) -> np.ndarray:
         """``(h, w) bool``: the pixels whose T1 point (``depth`` at ``pose``) projects into
         the image of at least one aligned partner (``partners``, poses relative to this
@@ -523,25 +599,7 @@ class ChangePerception:
         # rehearsal vs flight, tests)
         cv2.setRNGSeed(int(frame.view_id) % 2_147_483_647)
         partners = self._partners(reported)
-        pairs = []
-        for fr in partners:
-            t0 = time.perf_counter()
-            pts_a, pts_b = self.matcher.match_points(fr.features, feats)
-            timings["matching"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            try:
-                tv = two_view(pts_a, pts_b, self.K, fr.pose, reported,
-                              self.scene, gnss_sigma_m=(0.3 if fr.refined else p.gnss_sigma_m, p.gnss_sigma_m),
-                              icp_iterations=p.icp_iterations, fit_m=p.icp_fit_m, min_fit=p.icp_min_fit_fraction,
-                              min_inliers=p.min_inliers, attitude_sigma_deg=p.attitude_sigma_deg,
-                              change_min_fit=p.change_min_fit if p.align_on_unchanged else None,
-                              change_one_sided=p.change_one_sided, change_fallback=p.change_fallback)
-            except (ValueError, cv2.error) as exc:  # degenerate pair: no geometry from it
-                stats.setdefault("pair_errors", []).append(f"{fr.view_id}: {exc}")
-                timings["geometry"] += time.perf_counter() - t0
-                continue
-            timings["geometry"] += time.perf_counter() - t0
-            pairs.append((fr, tv))
+        pairs = [(fr, tv) for fr in partners if (tv := self._pair(fr, feats, reported, timings, stats)) is not None]
         best, dropped = settle_pairs([tv for _, tv in pairs])
         if dropped:
             stats["fallback_dropped"] = dropped
@@ -564,20 +622,24 @@ class ChangePerception:
         changed_pts, changed_sign, changed_uv, same_pts, tall_uv = [], [], [], [], []
         votes, partners, stereo, swept = [], [], [], []
         hidden_from = self._hidden_by_new_structure(r1.depth, pose) if pairs else None
-        for fr, tv in pairs:
-            if not tv.aligned:
-                continue
+        def compare(fr: _Frame, tv: TwoView, only: np.ndarray | None = None) -> None:
+            """this capture against one aligned pair; ``only (h, w) bool``: the pixels the
+            pair may speak for (the uncovered partner's), None: all"""
+            keep_uv = None if only is None else (lambda uv: only[np.clip(np.round(uv[:, 1]).astype(int), 0, shape[0] - 1),
+                                                                  np.clip(np.round(uv[:, 0]).astype(int), 0, shape[1] - 1)])
+            uv = (tv.uv2 + 0.5) * self.scale - 0.5
+            mine = np.ones(len(tv.points), bool) if keep_uv is None else keep_uv(uv)
             diff, dc = ray_range_compare(self.scene, tv.points, pose.position, self.t1.face_labels, p.vehicle_tall_m)
             diff1, dc1 = ray_range_compare(self.scene, tv.points, fr.pose.position, self.t1.face_labels, p.vehicle_tall_m)
             thr = p.range_threshold_m
-            add = (diff > thr) & (diff1 > thr) & ~dc & ~dc1
-            rem = (diff < -thr) & (diff1 < -thr) & ~dc & ~dc1
+            add = (diff > thr) & (diff1 > thr) & ~dc & ~dc1 & mine
+            rem = (diff < -thr) & (diff1 < -thr) & ~dc & ~dc1 & mine
             sel = add | rem
-            tall_uv.append((tv.uv2[sel & (np.minimum(np.abs(diff), np.abs(diff1)) > p.vehicle_tall_m)] + 0.5) * self.scale - 0.5)
-            same_pts.append(tv.points[(np.abs(diff) < thr) & (np.abs(diff1) < thr) & ~dc & ~dc1])
+            tall_uv.append(uv[sel & (np.minimum(np.abs(diff), np.abs(diff1)) > p.vehicle_tall_m)])
+            same_pts.append(tv.points[(np.abs(diff) < thr) & (np.abs(diff1) < thr) & ~dc & ~dc1 & mine])
             changed_pts.append(tv.points[sel])
             changed_sign.append(np.where(add[sel], 1, -1))
-            changed_uv.append((tv.uv2[sel] + 0.5) * self.scale - 0.5)
+            changed_uv.append(uv[sel])
             # the partner's pose relative to this capture as this pair measured it (the
             # essential matrix is exact to ~0.01 deg; absolute poses are not)
             A, B = tv.poses
@@ -588,6 +650,8 @@ class ChangePerception:
                                        window=p.ncc_window, min_texture=p.min_texture, normal_j=r1.normal,
                                        depth_tolerance_m=p.dense_depth_tolerance_m,
                                        hidden=hidden_from(partner.position) if hidden_from is not None else None)
+            if only is not None:
+                ncc = np.where(only, ncc, np.nan).astype(ncc.dtype)
             votes.append(ncc)
             if p.roof_sweep:
                 cand = np.isfinite(ncc) & (ncc < p.ncc_threshold) & ~dont & (r1.label != LABEL_ID["vegetation"])
@@ -601,8 +665,24 @@ class ChangePerception:
                     changed_uv.append(sw_uv[keep])  # detection-scale pixels already
                     stats["sweep_points"] = stats.get("sweep_points", 0) + int(keep.sum())
             if p.stereo_cue:
-                stereo.append(stereo_range_compare(gray, fr.gray, r1.depth, self.K_s, pose, partner, block=p.stereo_block,
-                                                   scale=p.stereo_scale))
+                st = stereo_range_compare(gray, fr.gray, r1.depth, self.K_s, pose, partner, block=p.stereo_block,
+                                          scale=p.stereo_scale)
+                if only is not None:  # (diff, resolution): no stereo range outside ``only``
+                    st = (np.where(only, st[0], np.nan).astype(st[0].dtype), st[1])
+                stereo.append(st)
+
+        for fr, tv in pairs:
+            if tv.aligned:
+                compare(fr, tv)
+        if p.uncovered_partner:
+            extra = self._uncovered_partner(r1.depth, pose, votes, dont, [fr for fr, _ in pairs])
+            if extra is not None:
+                fr, only = extra
+                tv = self._pair(fr, feats, reported, timings, stats)
+                stats["uncovered_partner"] = {"view": int(fr.view_id), "pixels": int(only.sum()),
+                                              "aligned": bool(tv is not None and tv.aligned)}
+                if tv is not None and tv.aligned:
+                    compare(fr, tv, only)
         cpts = np.concatenate(changed_pts) if changed_pts else np.zeros((0, 3))
         csign = np.concatenate(changed_sign) if changed_sign else np.zeros(0, int)
         cuv = np.concatenate(changed_uv) if changed_uv else np.zeros((0, 2))

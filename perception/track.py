@@ -83,6 +83,9 @@ class Target:
     trim: dict | None = None
     """the flight's trim of its roof (``perception.confirm.RoofTrim.as_dict``), once trimmed"""
     excavation: bool = False
+    completed: frozenset = frozenset()
+    """the T1 buildings its hull took in whole (``ChangeCluster.evidence['completed']`` of
+    the clusters behind it)"""
     """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
     one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
     growth: dict | None = None
@@ -482,7 +485,7 @@ class TargetTracker:
 
     def __init__(self, phi: float = 0.3, gap_m: float = 2.0, min_updates: int = 2, tentative_frames: int = 3,
                  stronger: float = 1.25, refine_off_nadir_deg: float = 40.0, union_excavations: bool = True,
-                 partial_inside: float = 0.9, cross_kind_gap_m: float = 0.0):
+                 partial_inside: float = 0.9, cross_kind_gap_m: float = 0.0, guard_completion: bool = True):
         if not 0 < phi < 1:
             raise ValueError(f"phi must be in (0, 1), got {phi}")
         if min_updates < 1:
@@ -498,6 +501,7 @@ class TargetTracker:
         if not 0 <= cross_kind_gap_m <= self.gap_m:
             raise ValueError(f"cross_kind_gap_m must be in [0, gap_m={self.gap_m}], got {cross_kind_gap_m}")
         self.cross_kind_gap_m = float(cross_kind_gap_m)
+        self.guard_completion = bool(guard_completion)
         self.min_updates = int(min_updates)
         self.tentative_frames = int(tentative_frames)
         self._frame = 0
@@ -516,7 +520,8 @@ class TargetTracker:
         """The tracker of a flight: ``phi`` (``planning.phi``) and the tracking keys of a
         ``mission.config.PerceptionConfig`` (``union_excavations``, ``cross_kind_gap_m``)."""
         return cls(phi=phi, union_excavations=perception.union_excavations,
-                   cross_kind_gap_m=perception.cross_kind_gap_m)
+                   cross_kind_gap_m=perception.cross_kind_gap_m,
+                   guard_completion=getattr(perception, "guard_completion", True))
 
     def split_ids(self, area: int, n: int) -> list[int]:
         """``n`` ids for the parts cut from ``area`` beside the one that keeps its id: fresh
@@ -546,7 +551,8 @@ class TargetTracker:
         return list(self._done)
 
     def _make(self, points: np.ndarray, kind: str, tid: int | None = None, support: int = 0,
-              seen_from: np.ndarray | None = None, core: np.ndarray | None = None, excavation: bool = False) -> Target:
+              seen_from: np.ndarray | None = None, core: np.ndarray | None = None, excavation: bool = False,
+              completed=()) -> Target:
         pts = _thin(np.asarray(points, float))
         V, F, vol = convex_hull(pts)
         if tid is None:
@@ -554,24 +560,40 @@ class TargetTracker:
         core = pts if core is None else _thin(np.asarray(core, float).reshape(-1, 3), max_points=20_000)
         return Target(pts, V, F, kind, tid, vol, support=int(support),
                       seen_from=np.zeros((0, 3)) if seen_from is None else seen_from, core=core,
-                      excavation=bool(excavation))
+                      excavation=bool(excavation), completed=frozenset(int(a) for a in completed))
 
     def _from_cluster(self, c: ChangeCluster, t: Target | None = None) -> Target:
         """A target whose hull is ``c``'s: a new one, or ``t`` replaced (its id and cameras kept)."""
+        done = c.evidence.get("completed") or () if getattr(c, "evidence", None) else ()
         if t is None:
             return self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras),
-                              core=c.evidence_points, excavation=bool(c.evidence.get("excavation")))
+                              core=c.evidence_points, excavation=bool(c.evidence.get("excavation")), completed=done)
         return self._make(c.points, c.kind, t.id, _support(c), _cameras(t.seen_from, c.cameras), c.evidence_points,
-                          excavation=bool(c.evidence.get("excavation")))
+                          excavation=bool(c.evidence.get("excavation")), completed=done)
 
     def _pit_union(self, t: Target, c: ChangeCluster) -> bool:
         """Both an excavation (``union_excavations``): the union branch whatever the IoU."""
         return self.union_excavations and t.excavation and bool(c.evidence.get("excavation"))
 
     def _union(self, t: Target, c: ChangeCluster, note: str) -> Target:
-        new = self._make(np.concatenate([t.points, c.points]), t.kind if t.kind == c.kind else "mixed", t.id,
+        """The area ``t`` grown by the cluster ``c`` (the paper's union branch). With
+        ``guard_completion``, a cluster with less evidence than the area that completed a T1
+        building the area has not taken in adds its points without that building: a partial
+        view of an annex's far edge completed the neighbour across the 1.4 m gap -- its
+        triangulated points stood 1.4-1.9 m from either building, its masks' extent touched
+        only the neighbour -- and the union took the whole neighbour into the extension
+        (demo, simulation seed 2, with a third pair partner: IoU 0.87 -> 0.30,
+        docs/perception.md). One frame cannot tell; the area's fuller evidence can."""
+        done = set(c.evidence.get("completed") or ()) if getattr(c, "evidence", None) else set()
+        points, taken = c.points, done
+        if (self.guard_completion and done - t.completed and _support(c) < t.support
+                and getattr(c, "uncompleted", None) is not None):
+            points, taken = c.uncompleted, set()
+            note += f" without building {sorted(done - t.completed)}"
+        new = self._make(np.concatenate([t.points, points]), t.kind if t.kind == c.kind else "mixed", t.id,
                          max(t.support, _support(c)), _cameras(t.seen_from, c.cameras),
-                         np.concatenate([t.core, c.evidence_points]), excavation=self._pit_union(t, c))
+                         np.concatenate([t.core, c.evidence_points]), excavation=self._pit_union(t, c),
+                         completed=t.completed | taken)
         new.history = t.history + [note]
         return new
 

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from perception.geometry import Pose, project_points
 from perception.pipeline import ChangePerception, FrameError, FrameInput, decode_jpeg
 from perception.render import Renderer, Sun
 from perception.track import TargetTracker, hull_iou
@@ -255,3 +256,36 @@ def test_vegetation_replaced_marks_cleared_trees_not_standing_ones():
     assert out[:, 32:53].mean() > 0.95 and not out[:, 55:].any()
     brown = np.full_like(t1, (110, 90, 70))
     assert not vegetation_replaced(cap, brown, label, veg).any()
+
+
+def test_an_uncovered_partner_checks_what_the_newest_partners_cannot_see():
+    """``uncovered_partner``: the two newest captures lie east of the capture and their
+    images do not hold the added roof to its west; an older capture over the roof does.
+    Without the option the roof has no dense vote and is not masked; with it the older
+    capture is paired for those pixels only -- the roof is masked, and every pixel the
+    geometric cue found with the newest partners stays found (it speaks for no pixel they
+    voted on)."""
+    t1 = box_mesh([KEPT], size=120, jitter=0.2)
+    t2 = box_mesh([KEPT, ADDED], size=120, seed=3)
+    world = Renderer(t2, "none", Sun(azimuth_deg=200, elevation_deg=40, shadows=True))
+    R = rotation_from_heading_tilt(0.0, 0.0)[0]
+    views = [np.array(v) for v in [(-25.0, 25.0, 70.0), (20.0, -10.0, 70.0), (24.0, 4.0, 70.0), (-6.0, 14.0, 70.0)]]
+    frames = [FrameInput(i, world.render(CAM, p, R).rgb, p, R, float(i)) for i, p in enumerate(views)]
+    x, y, sx, sy, h = ADDED
+    g = np.stack(np.meshgrid(np.linspace(x - sx / 2 + 1, x + sx / 2 - 1, 20),
+                             np.linspace(y - sy / 2 + 1, y + sy / 2 - 1, 20)), -1).reshape(-1, 2)
+    masks, geo, stats = {}, {}, {}
+    for on in (False, True):
+        cp = ChangePerception(t1, CAM, {**PARAMS, "uncovered_partner": on})
+        for f in frames:
+            res = cp.process(f)
+        masks[on], geo[on], stats[on] = res.diff_mask, res.geometry_mask, res.stats
+        u, v, _ = project_points(np.c_[g, np.full(len(g), h)], cp.K, Pose(views[-1], R))
+        assert ((u >= 0) & (u < CAM.width) & (v >= 0) & (v < CAM.height)).all()  # the roof is in view
+        roof = masks[on][np.round(v).astype(int), np.round(u).astype(int)]
+        stats[on]["roof"] = roof.mean()
+    assert stats[False]["partners"] == stats[True]["partners"] == 2
+    assert "uncovered_partner" not in stats[False] and stats[False]["roof"] < 0.2
+    assert stats[True]["uncovered_partner"]["view"] == 0 and stats[True]["uncovered_partner"]["aligned"]
+    assert stats[True]["roof"] > 0.9
+    assert not (geo[False] & ~geo[True]).any()

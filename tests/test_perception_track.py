@@ -732,3 +732,44 @@ def test_the_cross_kind_gap_comes_from_the_config(tmp_path):
     f.write_text("perception:\n  cross_kind_gap_m: 5\n")
     with pytest.raises(ConfigError, match="cross_kind_gap_m"):
         load_config(f)
+
+
+@pytest.mark.parametrize("guard", [False, True])
+def test_a_partial_view_does_not_take_the_neighbour_into_the_extension(guard):
+    """``guard_completion``: an extension area (its building 22 completed, 300 evidence
+    points) is joined by a cluster from a partial view of the annex's far edge (40 points)
+    that completed the neighbour 27 across the gap. Without the guard the union takes in the
+    whole neighbour; with it only the view's own points join, the area keeps only building
+    22 -- and a later cluster with more evidence than the area still brings 27 in. The
+    setting and each area's buildings survive the journal round trip."""
+    import json
+
+    from mission.flight_state import tracker_from_dict, tracker_to_dict
+
+    tr = TargetTracker(phi=0.3, min_updates=1, guard_completion=guard)
+    building = box_points([0, 0, 0], [20, 20, 11])
+    annex = box_points([20.5, 0, 0], [30, 10, 8], seed=1)
+    ext = ChangeCluster(np.concatenate([annex, building]), "mixed", evidence={"points": 300, "completed": [22]},
+                        core=annex, uncompleted=annex)
+    ext.volume = 5000.0
+    t = tr.update([ext], OVER)
+    assert t.completed == frozenset({22})
+    edge = box_points([28.0, 0, 0], [30, 10, 8], seed=2)
+    neighbour = box_points([31.4, 0, 0], [45, 20, 11], seed=3)
+    partial = ChangeCluster(np.concatenate([edge, neighbour]), "mixed", evidence={"points": 40, "completed": [27]},
+                            core=edge, uncompleted=edge)
+    partial.volume = 3000.0
+    t = tr.update([partial], OVER)
+    assert "union" in t.history[-1]
+    if guard:
+        assert t.points[:, 0].max() < 30.5 and t.completed == frozenset({22})
+        assert "without building [27]" in t.history[-1]
+    else:
+        assert t.points[:, 0].max() > 44 and t.completed == frozenset({22, 27})
+    back = tracker_from_dict(json.loads(json.dumps(tracker_to_dict(tr))))
+    assert back.guard_completion is guard and back.current.completed == t.completed
+    strong = ChangeCluster(np.concatenate([edge, neighbour]), "mixed", evidence={"points": 900, "completed": [27]},
+                           core=edge, uncompleted=edge)
+    strong.volume = 3000.0
+    t = back.update([strong], OVER)
+    assert t.points[:, 0].max() > 44 and 27 in t.completed
