@@ -459,7 +459,7 @@ class ChangePerception:
 
     def _uncovered_partner(self, depth: np.ndarray, pose: Pose, votes: list[np.ndarray], dont: np.ndarray,
                            taken: list[_Frame]) -> tuple[_Frame, np.ndarray] | None:
-        """The earlier capture that sees the most of this capture's *uncovered* T1 surface
+        """The earlier capture, other than the partners already tried (``taken``), that sees the most of this capture's *uncovered* T1 surface
         -- pixels (``depth`` at ``pose``) none of the partners' dense checks (``votes``) voted
         on -- with its own T1 render agreeing on the point's depth (not hidden in T1), and
         the pixels it may speak for; None when fewer than ``uncovered_min_px`` such pixels.
@@ -598,7 +598,7 @@ class ChangePerception:
         # per frame, a frame's result does not depend on what ran before it (replays,
         # rehearsal vs flight, tests)
         cv2.setRNGSeed(int(frame.view_id) % 2_147_483_647)
-        partners = self._partners(reported)
+        partners = chosen = self._partners(reported)
         pairs = [(fr, tv) for fr in partners if (tv := self._pair(fr, feats, reported, timings, stats)) is not None]
         best, dropped = settle_pairs([tv for _, tv in pairs])
         if dropped:
@@ -675,7 +675,7 @@ class ChangePerception:
             if tv.aligned:
                 compare(fr, tv)
         if p.uncovered_partner:
-            extra = self._uncovered_partner(r1.depth, pose, votes, dont, [fr for fr, _ in pairs])
+            extra = self._uncovered_partner(r1.depth, pose, votes, dont, chosen)
             if extra is not None:
                 fr, only = extra
                 tv = self._pair(fr, feats, reported, timings, stats)
