@@ -463,6 +463,11 @@ def _support(c: ChangeCluster) -> int:
     return int(c.evidence.get("points", len(c.points))) if getattr(c, "evidence", None) else int(len(c.points))
 
 
+def _completed(c: ChangeCluster) -> frozenset:
+    """The T1 buildings cluster ``c`` was completed with (``evidence['completed']``)."""
+    return frozenset(int(a) for a in (c.evidence.get("completed") or ())) if getattr(c, "evidence", None) else frozenset()
+
+
 def min_gap(a: np.ndarray, b: np.ndarray) -> float:
     """Smallest distance between two point sets."""
     from scipy.spatial import cKDTree
@@ -564,7 +569,7 @@ class TargetTracker:
 
     def _from_cluster(self, c: ChangeCluster, t: Target | None = None) -> Target:
         """A target whose hull is ``c``'s: a new one, or ``t`` replaced (its id and cameras kept)."""
-        done = c.evidence.get("completed") or () if getattr(c, "evidence", None) else ()
+        done = _completed(c)
         if t is None:
             return self._make(c.points, c.kind, support=_support(c), seen_from=_cameras(c.cameras),
                               core=c.evidence_points, excavation=bool(c.evidence.get("excavation")), completed=done)
@@ -584,11 +589,11 @@ class TargetTracker:
         only the neighbour -- and the union took the whole neighbour into the extension
         (demo, simulation seed 2, with a third pair partner: IoU 0.87 -> 0.30,
         docs/perception.md). One frame cannot tell; the area's fuller evidence can."""
-        done = set(c.evidence.get("completed") or ()) if getattr(c, "evidence", None) else set()
+        done = _completed(c)
         points, taken = c.points, done
         if (self.guard_completion and done - t.completed and _support(c) < t.support
                 and getattr(c, "uncompleted", None) is not None):
-            points, taken = c.uncompleted, set()
+            points, taken = c.uncompleted, frozenset()
             note += f" without building {sorted(done - t.completed)}"
         new = self._make(np.concatenate([t.points, points]), t.kind if t.kind == c.kind else "mixed", t.id,
                          max(t.support, _support(c)), _cameras(t.seen_from, c.cameras),
