@@ -27,6 +27,8 @@ A reduced camera (320 x 240, same five-camera rig, full-scale feature detection)
 prior path of ``min_observers`` 10 and the rehearsal run beside the flight in its own
 process keep the test at ~3 minutes on 2 cores (2026-12-24: 298 views, 3 changes, both done
 in 176 s; flown one after the other with ``min_observers`` 5, as before: 468 views, 393 s).
+2026-12-25, after the default perception found more at 320 px: with the third pair partner
+324 s; without it (below) 268 s, 424 views, 5 changes.
 """
 
 from __future__ import annotations
@@ -63,6 +65,10 @@ def demo(tmp_path_factory):
     c = yaml.safe_load((ROOT / "field_configs" / "demo.yaml").read_text())
     c["camera"].update(width=WIDTH, height=WIDTH * 3 // 4)
     c["perception"]["detect_scale"] = 1.0
+    # the third pair partner (perception.uncovered_partner, on by default since 2026-12-25)
+    # costs this test 324 s instead of ~180 s; it tests fly = rehearse, and both runs share
+    # this config. The partner itself: tests/test_perception.py, the rehearsal tests
+    c["perception"]["uncovered_partner"] = False
     # the comparison below needs several changes to compare (it tests fly = rehearse, not
     # recall). Measured 2026-12-24 at 320 px, rehearsal alone: min_observers 5 (the old
     # setting) 468 views, 6 changes; 20 (the default) 437 views, 6 changes; 10: 298 views,
