@@ -184,8 +184,9 @@ class PerceptionConfig(StrictModel):
                                      "least this share of its judged evidence points is confirmed")
     partner_history: int = Field(48, ge=1, description="captures searched (newest first) for the pair partners of "
                                  "the geometric cue; the latest recent_views of them also feed the extraction")
-    uncovered_partner: bool = Field(True, description="a third pair partner, the earlier capture that sees most of "
-                                    "the T1 surface no partner's dense check voted on; it speaks only for those pixels")
+    uncovered_partner: bool = Field(False, description="a third pair partner, the earlier capture that sees most of "
+                                    "the T1 surface no partner's dense check voted on; it speaks only for those pixels "
+                                    "(off: three live demo flights detected less with it, docs/perception.md)")
     uncovered_min_px: int = Field(200, ge=1, description="detection-scale pixels the uncovered partner must see")
     refute_after_views: int = Field(4, ge=0, description="mid-flight: once this many exploration stops have been "
                                     "spent on a change area, the captures so far vote on it (the flight "

@@ -39,12 +39,13 @@ class DetectionParams:
     """captures searched for those partners, newest first (16 until 2026-12-18: an
     exploration stop 5 m from the last one, or back at an area after a detour, then found
     its partners only further back; docs/perception.md)"""
-    uncovered_partner: bool = True
+    uncovered_partner: bool = False
     """a third partner for the pixels no partner's dense check voted on: the capture in
     ``partner_history`` that sees most of their T1 surface unhidden
     (``ChangePerception._uncovered_partner``); it speaks only for those pixels (seven
     replayed flights: every one gained or held with ``guard_completion``, one detection
-    more, one false hull more; docs/perception.md, "A third partner")"""
+    more, one false hull more; but three live demo flights 15/15 -> 13/15 detected, so off
+    by default since 2026-12-25; docs/perception.md, "A third partner")"""
     uncovered_min_px: int = 200
     """detection-scale pixels the uncovered partner must see (and the least uncovered)"""
     min_inliers: int = 30

@@ -65,9 +65,10 @@ def demo(tmp_path_factory):
     c = yaml.safe_load((ROOT / "field_configs" / "demo.yaml").read_text())
     c["camera"].update(width=WIDTH, height=WIDTH * 3 // 4)
     c["perception"]["detect_scale"] = 1.0
-    # the third pair partner (perception.uncovered_partner, on by default since 2026-12-25)
-    # costs this test 324 s instead of ~180 s; it tests fly = rehearse, and both runs share
-    # this config. The partner itself: tests/test_perception.py, the rehearsal tests
+    # the third pair partner (perception.uncovered_partner, off by default again since the
+    # live flights of 2026-12-25) cost this test 324 s instead of 268 s while it was on; it
+    # tests fly = rehearse, and both runs share this config. The partner itself:
+    # tests/test_perception.py
     c["perception"]["uncovered_partner"] = False
     # the comparison below needs several changes to compare (it tests fly = rehearse, not
     # recall). Measured 2026-12-24 at 320 px, rehearsal alone: min_observers 5 (the old
