@@ -83,11 +83,11 @@ class Target:
     trim: dict | None = None
     """the flight's trim of its roof (``perception.confirm.RoofTrim.as_dict``), once trimmed"""
     excavation: bool = False
+    """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
+    one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
     completed: frozenset = frozenset()
     """the T1 buildings its hull took in whole (``ChangeCluster.evidence['completed']`` of
     the clusters behind it)"""
-    """made only of excavation clusters (``ChangeCluster.evidence['excavation']``): another
-    one grows it by union whatever the IoU (``TargetTracker`` ``union_excavations``)"""
     growth: dict | None = None
     """the flight's growth of its roof (``perception.roof_extent.RoofGrowth.as_dict``), when it
     grew"""
@@ -523,10 +523,11 @@ class TargetTracker:
     @classmethod
     def from_config(cls, phi: float, perception) -> "TargetTracker":
         """The tracker of a flight: ``phi`` (``planning.phi``) and the tracking keys of a
-        ``mission.config.PerceptionConfig`` (``union_excavations``, ``cross_kind_gap_m``)."""
+        ``mission.config.PerceptionConfig`` (``union_excavations``, ``cross_kind_gap_m``,
+        ``guard_completion``)."""
         return cls(phi=phi, union_excavations=perception.union_excavations,
                    cross_kind_gap_m=perception.cross_kind_gap_m,
-                   guard_completion=getattr(perception, "guard_completion", True))
+                   guard_completion=perception.guard_completion)
 
     def split_ids(self, area: int, n: int) -> list[int]:
         """``n`` ids for the parts cut from ``area`` beside the one that keeps its id: fresh
@@ -592,7 +593,7 @@ class TargetTracker:
         done = _completed(c)
         points, taken = c.points, done
         if (self.guard_completion and done - t.completed and _support(c) < t.support
-                and getattr(c, "uncompleted", None) is not None):
+                and c.uncompleted is not None):
             points, taken = c.uncompleted, frozenset()
             note += f" without building {sorted(done - t.completed)}"
         new = self._make(np.concatenate([t.points, points]), t.kind if t.kind == c.kind else "mixed", t.id,
