@@ -103,6 +103,31 @@ def _cap_field(cap, *names):
     raise RevisitError(f"simulated camera capture has none of {names}")
 
 
+def _world_clearance(bundle, track: np.ndarray, home: np.ndarray, cfg: RevisitConfig, journal, console) -> dict | None:
+    """The flown track's clearance over the T2 world (``mission.safety.track_clearance``):
+    the field envelope checks every segment against T1 only, and a change can be a new tower
+    under the view plane. Logged (``t2_clearance``; ``clearance_violation`` and a warning
+    when under ``vehicle.min_clearance_m``); a failure here costs the figure, not the results."""
+    from mission.safety import track_clearance
+
+    try:
+        wc = track_clearance(bundle.t2, track, home, cfg.vehicle.min_clearance_m)
+    except Exception as exc:  # the results are written; this figure is an addition
+        journal.record("t2_clearance_error", error=repr(exc))
+        return None
+    if wc is None:
+        return None
+    rec = wc.to_record()
+    journal.record("t2_clearance", **rec)
+    if wc.below:
+        journal.record("clearance_violation", **rec)
+        console.print(f"[bold red]the flown path passed {wc.min_m:.1f} m over the T2 world near "
+                      f"({wc.at_enu[0]:.0f}, {wc.at_enu[1]:.0f}) ENU, under vehicle.min_clearance_m "
+                      f"{wc.limit_m:g} m ({wc.below} of {wc.samples} track samples): in the field this is a "
+                      f"collision risk the T1 envelope cannot see[/bold red]")
+    return rec
+
+
 def _demo_bundle() -> Path:
     try:
         from mission.world.synth import demo_bundle
@@ -365,6 +390,7 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
     records = journal.write_hulls(hulls, bundle.geo, properties=[t.properties() for t in targets])
     track = vehicle.track_array
     length = journal.write_path(track[:, 1:], bundle.geo, record=True)
+    clearance = _world_clearance(bundle, track[:, 1:], home, cfg, journal, console)
     nbv = planner.step_times if planner is not None else []
     summary = {
         "scene": bundle.name,
@@ -383,6 +409,8 @@ def run_rehearsal(scene_dir: Path | None, config: Path | None, out: Path, method
         "home_enu": [round(float(c), 3) for c in home],
         "view_plane": plane,
     }
+    if clearance is not None:
+        summary["t2_clearance"] = clearance
     if aborted is not None:
         summary["aborted"] = {"reason": aborted, "at_stop": int(i)}
     if frame_faults:

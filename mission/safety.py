@@ -17,6 +17,9 @@ clearance, over points sampled every ``leg_step_m`` along the legs between them:
   return (cruise home at the current height, then the descent):
   ``battery_pct - 100 E / capacity >= battery_reserve_pct``.
 
+A rehearsal also measures its flown track over the T2 world (``track_clearance``): what the
+T1 checks cannot see, a building put up since T1 under the view plane.
+
 ``FeasibilityReport`` keeps every figure; ``text()`` is the operator's report and
 ``write_png`` draws it (top-down: fence, T1 height map, waypoints coloured by clearance,
 the route and home; side: height profile of the route over T1). Frames: scene ENU metres.
@@ -76,15 +79,7 @@ class Envelope:
     # ------------------------------------------------------------------ geometry
     def surface_below(self, xy: np.ndarray) -> np.ndarray:
         """``(N,)`` height of the highest T1 surface under each ``xy (N, 2)`` (z_floor where none)."""
-        import open3d as o3d
-
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        rays = np.zeros((len(xy), 6), np.float32)
-        rays[:, :2] = xy
-        rays[:, 2] = self.z_top
-        rays[:, 5] = -1.0
-        t = self.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
-        return np.where(np.isfinite(t), self.z_top - t, self.z_floor)
+        return surface_below(self.raycaster, xy, self.z_top, self.z_floor)
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """``(N,)`` height of each ENU point ``(N, 3)`` above the T1 surface below it."""
@@ -129,6 +124,63 @@ class Envelope:
         """Battery percent needed to fly home from ``position`` and land with the reserve."""
         _, back = self.flight_time(position, np.zeros((0, 3)), 0)
         return self.pct_for(back) + self.reserve_pct
+
+
+def surface_below(raycaster, xy: np.ndarray, z_top: float, z_floor: float) -> np.ndarray:
+    """``(N,)`` height of the highest surface of ``raycaster`` (an open3d ``RaycastingScene``)
+    under each ``xy (N, 2)``: a vertical ray cast down from ``z_top``; ``z_floor`` where none."""
+    import open3d as o3d
+
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    rays = np.zeros((len(xy), 6), np.float32)
+    rays[:, :2] = xy
+    rays[:, 2] = z_top
+    rays[:, 5] = -1.0
+    t = raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    return np.where(np.isfinite(t), z_top - t, z_floor)
+
+
+@dataclass
+class WorldClearance:
+    """How close a flown track came to the structure of a world mesh (``track_clearance``):
+    ``min_m`` the least height over the surface below, ``at_enu`` where, ``below`` how many
+    track samples were under ``limit_m`` (``vehicle.min_clearance_m``), ``samples`` how many
+    were checked (every ``step_m`` along the track, the take-off and landing column over home
+    left out)."""
+
+    min_m: float
+    at_enu: list[float]
+    below: int
+    samples: int
+    limit_m: float
+    step_m: float
+
+    def to_record(self) -> dict:
+        return {"min_m": round(self.min_m, 2), "at_enu": [round(float(c), 2) for c in self.at_enu],
+                "below_limit": int(self.below), "samples": int(self.samples), "limit_m": float(self.limit_m),
+                "step_m": float(self.step_m)}
+
+
+def track_clearance(mesh, track: np.ndarray, home: np.ndarray, limit_m: float, *, step_m: float = 2.0,
+                    home_radius_m: float = 3.0) -> WorldClearance | None:
+    """The clearance of a flown ``track (K, 3)`` ENU over ``mesh`` (a ``planning.scene.Mesh``):
+    in a rehearsal, the T2 world -- what the vehicle really flew over, new towers included,
+    which the envelope's T1 check cannot know. The track is resampled every ``step_m``; the
+    samples within ``home_radius_m`` (plan) of ``home`` (the take-off climb, the landing) are
+    left out. None when no sample is left."""
+    p = np.asarray(track, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return None
+    pts = _leg_samples(p[0], p[1:], step_m) if len(p) > 1 else p
+    home = np.asarray(home, dtype=np.float64).reshape(3)
+    pts = pts[np.linalg.norm(pts[:, :2] - home[:2], axis=1) > home_radius_m]
+    if not len(pts):
+        return None
+    z_top = float(max(mesh.vertices[:, 2].max(), pts[:, 2].max())) + 10.0
+    clear = pts[:, 2] - surface_below(mesh.raycasting_scene(), pts[:, :2], z_top, float(mesh.vertices[:, 2].min()))
+    k = int(np.argmin(clear))
+    return WorldClearance(float(clear[k]), pts[k].tolist(), int(np.count_nonzero(clear < limit_m)), int(len(pts)),
+                          float(limit_m), float(step_m))
 
 
 def geofence_polygon(t1, margin_m: float) -> np.ndarray:

@@ -83,6 +83,11 @@ def test_rehearsal_finds_the_added_box(scene_and_config, flown):
     coords = np.array(path["features"][0]["geometry"]["coordinates"])
     assert np.allclose(coords[0], coords[-1])
     assert summary["flight_time_s"] > summary["path_length_m"] / 10.0
+    # the flown track's clearance over the T2 world (the added 25 m box included): flown at
+    # the 70 m plane, and logged
+    cl = summary["t2_clearance"]
+    assert 40.0 <= cl["min_m"] <= 70.5 and cl["below_limit"] == 0 and cl["samples"] > 100
+    assert "t2_clearance" in kinds and "clearance_violation" not in kinds
 
 
 def test_baseline_runs_through_the_same_loop(scene_and_config):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mission.config import VehicleConfig
-from mission.safety import Envelope, SafetyError, check_route, fence_fits, geofence_polygon
+from mission.safety import Envelope, SafetyError, check_route, fence_fits, geofence_polygon, track_clearance
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +36,28 @@ def test_clearance_is_measured_above_the_t1_surface(env):
     assert c[0] == pytest.approx(15.0, abs=0.05)          # above the 30 m box
     assert c[1] == pytest.approx(45.0, abs=0.05)          # above the ground (z = 0)
     assert c[2] == pytest.approx(46.0, abs=0.05)          # nothing below: the lowest T1 point (-1)
+
+
+def test_track_clearance_over_a_world_finds_the_low_pass_and_leaves_home_out(tmp_path):
+    """The rehearsal's check of the flown track over T2: a 30 m box under a track flown at 45
+    m is a 15 m pass, under a 20 m limit; the climb and the landing over home do not count."""
+    from conftest import write_box_bundle
+    from planning.scene import load_bundle
+
+    world = load_bundle(write_box_bundle(tmp_path / "w", [(0.0, 0.0, 20.0, 20.0, 30.0)], size=120.0)).t1
+    home = np.array([0.0, -50.0, 0.0])
+    track = np.array([home, [0.0, -50.0, 45.0], [0.0, 40.0, 45.0], [0.0, -50.0, 45.0], home])
+    wc = track_clearance(world, track, home, limit_m=20.0, step_m=1.0)
+    assert wc.min_m == pytest.approx(15.0, abs=0.05) and abs(wc.at_enu[0]) <= 10.0 and abs(wc.at_enu[1]) <= 10.0
+    # the box is 20 m across, crossed twice: about 2 x 21 one-metre samples under the limit
+    assert 38 <= wc.below <= 46 and wc.samples > 150
+    rec = wc.to_record()
+    assert rec["below_limit"] == wc.below and rec["limit_m"] == 20.0
+    # a track that keeps to the ground's side of the box clears it: the take-off column is left out
+    side = np.array([home, [0.0, -50.0, 45.0], [40.0, -50.0, 45.0], [0.0, -50.0, 45.0], home])
+    clear = track_clearance(world, side, home, limit_m=20.0, step_m=1.0)
+    assert clear.min_m == pytest.approx(45.0, abs=0.05) and clear.below == 0
+    assert track_clearance(world, np.array([home]), home, limit_m=20.0) is None
 
 
 def test_a_route_over_the_box_too_low_fails_with_the_waypoint_named(env):
