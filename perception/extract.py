@@ -305,6 +305,12 @@ of each annex cluster lay 0.4-1.3 m from its own building's wall, and the annex'
 nearest the neighbour across the 1.4 m gap 1.7-1.9 m from it"""
 
 
+NOTCH_MARGIN_M = 3.0
+"""How far past a building's plan-view convex hull an annex filling its notch may reach
+(``BuildingObjects.notch_of``): the generator's annexes and real ones stand out of the notch
+by a few metres (3.2 m on ``scene synth --size 350 --seed 101``)"""
+
+
 class BuildingObjects:
     """T1 buildings as separate objects: connected pieces of the building-labelled faces
     of each source object (``planning.priors.building_groups``, so the buildings of one
@@ -384,7 +390,8 @@ class BuildingObjects:
             return []
         touch = self._contacts(cluster, contact_m)
         if not touch:
-            return []
+            notch = self.notch_of(new_structure)
+            return [] if notch is None else [notch]
         out = []
         new = self._contacts(new_structure, contact_m)
         new_hit = {a for a, c in new.items() if c >= 5}
@@ -413,7 +420,12 @@ class BuildingObjects:
             best = max(both, key=both.get) if both else None
             if best is not None and both[best] >= 5 and list(both.values()).count(both[best]) == 1:
                 new_hit.add(best)
+        notch = self.notch_of(new_structure) if not new_hit else None
+        if notch is not None:  # new structure in one building's notch, short of its walls
+            out.append(notch)
         for a, c in touch.items():
+            if a in out:
+                continue
             if c < max(5, min_fraction * len(cluster)):
                 continue
             if a not in new_hit:
@@ -430,6 +442,71 @@ class BuildingObjects:
                     continue
             out.append(a)
         return out
+
+    def notch_of(self, new_structure: np.ndarray | None, margin_m: float = NOTCH_MARGIN_M, inside: float = 0.8,
+                 within: float = 0.25, others: float = 0.3, max_fill: float = 0.9, reach_m: float = 15.0,
+                 above_m: float = 2.0) -> int | None:
+        """The building whose notch the new structure fills. A building's rectangle is the
+        minimum-area rectangle of its plan (OpenCV ``minAreaRect``); its *fill* the share of
+        the rectangle its plan covers (1 m cells). The one building, of fill under
+        ``max_fill`` (an L or a U, not a box), whose rectangle holds ``within`` of the new
+        structure's points and, grown by ``margin_m``, ``inside`` of them, no other building's
+        grown rectangle holding ``others`` of them, and whose top the new structure does not
+        pass by more than ``above_m`` (an annex in an L's notch, not a tower in a
+        courtyard). Why: an annex built into the notch of an L-shaped building stands against
+        the notch's inner walls, but where those are in the building's shadow or hidden from
+        the partners, its triangulated points and the masks' roof extent stop metres short of
+        them, nothing touches the building, and the change is reported as the annex alone --
+        under a tenth of the ground truth's old-and-new union (``scene synth --size 350 --seed
+        101 --relief 20``: the annex's points 2.5-6 m from the notch's walls, 4 m from the
+        neighbour across the street; docs/perception.md "An annex in a notch"). None when no
+        building qualifies, or the points are fewer than 5."""
+        if self.tree is None or new_structure is None or len(new_structure) < 5:
+            return None
+        pts = np.asarray(new_structure, np.float64)
+        xy = pts[:, :2]
+        centre = xy.mean(axis=0)
+        spread = float(np.max(np.linalg.norm(xy - centre, axis=1)))
+        near = self._plan_tree().query_ball_point(centre, reach_m + spread)
+        if not near:
+            return None
+        share, rects = {}, {}
+        for g in np.unique(self.group[np.asarray(near, np.int64)]):
+            r = self._rectangle(int(g))
+            if r is None:
+                continue
+            centre_g, axes, half, _, _ = rects[int(g)] = r
+            sd = np.max(np.abs((xy - centre_g) @ axes.T) - half, axis=1)  # <= 0 inside the rectangle
+            share[int(g)] = (float(np.mean(sd <= margin_m)), float(np.mean(sd <= 0.0)))
+        if not share:
+            return None
+        best = max(share, key=lambda g: share[g][0])
+        if (share[best][0] < inside or share[best][1] < within or rects[best][3] >= max_fill
+                or any(v[0] >= others for g, v in share.items() if g != best)):
+            return None
+        if float(np.median(pts[:, 2])) > rects[best][4] + above_m:
+            return None
+        return best
+
+    def _rectangle(self, group: int):
+        """``(centre (2,), axes (2, 2), half sides (2,), fill, top z)`` of a building's plan
+        (``notch_of``), cached; None for a degenerate plan."""
+        import cv2
+
+        cache = self.__dict__.setdefault("_rects", {})
+        if group not in cache:
+            pts = self.points_of(group)
+            out = None
+            if len(pts) >= 3:
+                (cx, cy), (w, h), ang = cv2.minAreaRect(pts[:, :2].astype(np.float32))
+                if w >= 1.0 and h >= 1.0:
+                    a = np.radians(ang)
+                    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+                    cells = np.unique(np.floor((pts[:, :2] - [cx, cy]) @ axes.T).astype(np.int64), axis=0)
+                    out = (np.array([cx, cy]), axes, np.array([w / 2.0, h / 2.0]), len(cells) / max(w * h, 1.0),
+                           float(pts[:, 2].max()))
+            cache[group] = out
+        return cache[group]
 
     def _contacts(self, points: np.ndarray | None, contact_m: float) -> dict[int, int]:
         """Building id -> how many of ``points`` have it nearest within ``contact_m``."""

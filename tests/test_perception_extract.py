@@ -601,3 +601,55 @@ def test_a_shadow_in_the_mask_keeps_a_ghost_strip_unless_the_foot_check_reads_th
     assert -17.0 < lo[True, 1] < -13.0  # its outer part goes
     assert lo[True, 3] > -11.5
     assert on_roof[False, 3] == on_roof[True, 3] > 250  # the roof is kept
+
+
+def _with_prism(t1, polygon, height):
+    """``t1`` with one more building object: the ``polygon`` (plan, metres) extruded to ``height``."""
+    import trimesh
+    from shapely.geometry import Polygon
+
+    from planning.scene import Mesh
+
+    m = trimesh.creation.extrude_polygon(Polygon(polygon), height)
+    v = np.asarray(m.vertices, float)
+    f = np.asarray(m.faces) + len(t1.vertices)
+    uv = np.stack([v[:, 0] / 160.0 + 0.5, v[:, 1] / 160.0 + 0.5], axis=1).astype(np.float32)
+    return Mesh(vertices=np.concatenate([t1.vertices, v]), faces=np.concatenate([t1.faces, f]).astype(np.int32),
+                face_labels=np.concatenate([t1.face_labels, np.full(len(f), LABEL_ID["building"], np.int8)]),
+                face_material=np.concatenate([t1.face_material, np.ones(len(f), np.int32)]),
+                uv=np.concatenate([t1.uv, uv]), vertex_colors=np.ones((len(v) + len(t1.vertices), 4), np.float32),
+                materials=t1.materials, face_object=np.concatenate([t1.face_object, np.full(len(f), t1.face_object.max() + 1,
+                                                                                            np.int32)]),
+                object_names=t1.object_names + ["prism"])
+
+
+L_SHAPE = [(-10.0, -15.0), (10.0, -15.0), (10.0, 0.0), (0.0, 0.0), (0.0, 15.0), (-10.0, 15.0)]
+
+
+def test_an_annex_in_an_l_shaped_buildings_notch_short_of_its_walls_completes_that_building():
+    # the annex fills the notch (x 0..10, y 0..15) and stands 2 m out of it, but its points
+    # stop 3-4 m short of the notch's inner walls: nothing touches the L within 2 m. A
+    # neighbour across an 8 m street (x 20..30) holds none of it
+    t1 = _with_prism(box_mesh([(25.0, 5.0, 10.0, 20.0, 12.0), (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)]), L_SHAPE, 15.0)
+    buildings = BuildingObjects(t1)
+    ell = int(buildings.group[np.argmin(np.linalg.norm(buildings.points - [-5.0, 10.0, 15.0], axis=1))])
+    annex = _roof_grid(3.0, 12.0, 4.0, 14.0, 12.0, step=1.0)
+    assert not buildings._contacts(annex, 2.0)
+    assert buildings.notch_of(annex) == ell
+    assert buildings.touching(annex, new_structure=annex) == [ell]
+    # a tower put up in the notch, over the L's top: not an extension of it
+    assert buildings.notch_of(annex + [0.0, 0.0, 30.0]) is None
+    # new structure out in the street, off the rectangle, or a handful of points: nothing
+    assert buildings.notch_of(_roof_grid(14.0, 18.0, -10.0, 10.0, 8.0)) is None
+    assert buildings.notch_of(annex[:4]) is None
+
+
+def test_new_structure_beside_a_box_building_is_no_notch():
+    # the same points beside a plain box (the L's west half): its rectangle is its plan, so
+    # points 3-12 m off its wall are a building of their own
+    t1 = _with_prism(box_mesh([(25.0, 5.0, 10.0, 20.0, 12.0), (-60.0, 60.0, 10.0, 10.0, 9.0), (60.0, -60.0, 10.0, 10.0, 9.0)]), [(-10.0, -15.0), (0.0, -15.0), (0.0, 15.0), (-10.0, 15.0)],
+                     15.0)
+    buildings = BuildingObjects(t1)
+    annex = _roof_grid(3.0, 12.0, 4.0, 14.0, 12.0, step=1.0)
+    assert buildings.notch_of(annex) is None
+    assert buildings.touching(annex, new_structure=annex) == []
