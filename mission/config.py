@@ -108,6 +108,8 @@ class PerceptionConfig(StrictModel):
                                     "union of its clusters whatever their IoU, an explored one too (not in the paper)")
     guard_completion: bool = Field(True, description="a change area grown by a cluster with less evidence does not "
                                    "take in a T1 building that cluster alone completed (only the cluster's own points)")
+    notch_completion: bool = Field(True, description="new structure filling an L-shaped T1 building's notch, short "
+                                   "of its walls, takes in that building (BuildingObjects.notch_of)")
     cross_kind_gap_m: float = Field(0.0, ge=0, le=2.0, description="an 'added' cluster and a 'removed' area (or the "
                                     "reverse) are one change area only when their hulls overlap or their points come "
                                     "within this (same kinds: 2 m); a demolition and a new building on the next lot "

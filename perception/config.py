@@ -133,6 +133,9 @@ class DetectionParams:
     default; the silhouettes never feed extraction)"""
     complete_buildings: bool = True
     """a change cluster touching a T1 building takes in the whole building"""
+    notch_completion: bool = True
+    """new structure filling an L-shaped building's notch, short of its walls, takes in that
+    building too (``extract.BuildingObjects.notch_of``; docs/perception.md "An annex in a notch")"""
     split_by_building: bool = True
     """a cluster completed with two or more T1 buildings becomes one change per building
     (``extract._building_parts`` per frame, ``extract.area_building_changes`` per tracked

@@ -321,8 +321,11 @@ class BuildingObjects:
     ``min_fraction``) is completed with it: the change volume of a raised, extended or
     removed building is the whole building."""
 
-    def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0, merged_pieces: int = 3):
+    def __init__(self, mesh, max_objects_fraction: float = 0.2, spacing_m: float = 1.0, merged_pieces: int = 3,
+                 notch: bool = True):
         from scipy.spatial import cKDTree
+
+        self.notch = bool(notch)  # ``notch_of`` in ``touching`` (``perception.notch_completion``)
 
         from planning.config import LABEL_ID
 
@@ -461,7 +464,7 @@ class BuildingObjects:
         101 --relief 20``: the annex's points 2.5-6 m from the notch's walls, 4 m from the
         neighbour across the street; docs/perception.md "An annex in a notch"). None when no
         building qualifies, or the points are fewer than 5."""
-        if self.tree is None or new_structure is None or len(new_structure) < 5:
+        if not self.notch or self.tree is None or new_structure is None or len(new_structure) < 5:
             return None
         pts = np.asarray(new_structure, np.float64)
         xy = pts[:, :2]

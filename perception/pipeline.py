@@ -143,7 +143,7 @@ class ChangePerception:
         self.renderer = Renderer(t1, lighting=t1_lighting)
         self.scene = self.renderer.scene
         self.ground = GroundModel(t1)
-        self.buildings = BuildingObjects(t1) if self.params.complete_buildings else None
+        self.buildings = BuildingObjects(t1, notch=self.params.notch_completion) if self.params.complete_buildings else None
         self.matcher = make_matcher(self.params)
         self.scale = float(self.params.detect_scale)
         self.cam_s = scaled_camera(camera, self.scale)
