@@ -306,8 +306,8 @@ nearest the neighbour across the 1.4 m gap 1.7-1.9 m from it"""
 
 
 NOTCH_MARGIN_M = 3.0
-"""How far past a building's plan-view convex hull an annex filling its notch may reach
-(``BuildingObjects.notch_of``): the generator's annexes and real ones stand out of the notch
+"""How far past a building's plan rectangle (its minimum-area rectangle) an annex filling its
+notch may reach (``BuildingObjects.notch_of``): the generator's annexes and real ones stand out of the notch
 by a few metres (3.2 m on ``scene synth --size 350 --seed 101``)"""
 
 
@@ -386,7 +386,8 @@ class BuildingObjects:
         a removed or raised building's old roof is inside every view's mask, while a mask
         that spills from a change onto a neighbour's facade touches the neighbour without
         reaching its roof (measured on the demo scene: the facade beside a removed
-        building)."""
+        building). Where new structure hit no building so, the building whose notch it fills
+        (``notch_of``) is taken whether the cluster touches it or not."""
         from scipy.spatial import cKDTree
 
         if self.tree is None or not len(cluster):
