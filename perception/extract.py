@@ -325,9 +325,10 @@ class BuildingObjects:
                  notch: bool = True):
         from scipy.spatial import cKDTree
 
-        self.notch = bool(notch)  # ``notch_of`` in ``touching`` (``perception.notch_completion``)
-
         from planning.config import LABEL_ID
+
+        self.notch = bool(notch)  # ``notch_of`` in ``touching`` (``perception.notch_completion``)
+        self._rects: dict[int, tuple | None] = {}  # ``_rectangle`` per group
 
         sel = np.flatnonzero(mesh.face_labels == LABEL_ID["building"])
         self.points = np.zeros((0, 3))
@@ -393,9 +394,6 @@ class BuildingObjects:
         if self.tree is None or not len(cluster):
             return []
         touch = self._contacts(cluster, contact_m)
-        if not touch:
-            notch = self.notch_of(new_structure)
-            return [] if notch is None else [notch]
         out = []
         new = self._contacts(new_structure, contact_m)
         new_hit = {a for a, c in new.items() if c >= 5}
@@ -497,7 +495,7 @@ class BuildingObjects:
         (``notch_of``), cached; None for a degenerate plan."""
         import cv2
 
-        cache = self.__dict__.setdefault("_rects", {})
+        cache = self._rects
         if group not in cache:
             pts = self.points_of(group)
             out = None
